@@ -1,0 +1,114 @@
+"""The ``softtwin`` command line: one subcommand per job, ``--help`` on each."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+from . import __version__
+
+
+def _observe(args) -> int:
+    from .observers import make_observer
+    from .robot import load_robot
+    from .sensorlog import format_pose_csv, read_sensor_csv
+
+    robot = load_robot(args.robot)
+    observer = make_observer(args.observer, robot)
+    log = read_sensor_csv(args.sensors, n_modules=robot.n_modules)
+    pose, _ = observer.observe(log.t, log.tof, log.roll, log.pitch)
+    text = format_pose_csv(log.t, pose.p_upper, pose.p_tip)
+    if args.output in (None, "-"):
+        sys.stdout.write(text)
+    else:
+        write_atomically(args.output, text)
+    return 0
+
+
+def write_atomically(path, text: str) -> None:
+    """Write a file whole or not at all (temporary file in the same folder, then rename)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent or ".")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .observers import DEFAULT_OBSERVER, OBSERVERS
+
+    parser = argparse.ArgumentParser(
+        prog="softtwin",
+        description="Teleoperate modular pneumatic soft robots, observe their pose, simulate them.",
+    )
+    parser.add_argument("--version", action="version", version=f"softtwin {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    obs = sub.add_parser(
+        "observe",
+        help="observe platform positions from a sensor log (CSV in, CSV out)",
+        description="Run an observer over a sensor log (t_s,m1_tof_mm,m1_roll_deg,m1_pitch_deg,...) "
+        "and write t_s,m1_x_mm,...,tip_z_mm, one row per input row.",
+    )
+    obs.add_argument("--robot", required=True, help="robot description (TOML)")
+    obs.add_argument(
+        "--observer",
+        default=DEFAULT_OBSERVER,
+        choices=list(OBSERVERS),
+        help=f"observer (default {DEFAULT_OBSERVER}; rigid = the paper's)",
+    )
+    obs.add_argument("-o", "--output", help="output CSV file (default: standard output)")
+    obs.add_argument("sensors", help="sensor log CSV")
+    obs.set_defaults(func=_observe)
+
+    for register in _EXTRA_COMMANDS:
+        register(sub)
+    return parser
+
+
+def _register_extras() -> list:
+    """Subcommands that live in their own modules (each has ``register(subparsers)``)."""
+    import importlib
+
+    out = []
+    for name in ("softtwin.calibrate",):
+        try:
+            mod = importlib.import_module(name)
+        except ImportError:
+            continue
+        if hasattr(mod, "register"):
+            out.append(mod.register)
+    return out
+
+
+_EXTRA_COMMANDS: list = []
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .robot import RobotError
+    from .sensorlog import LogError
+
+    _EXTRA_COMMANDS[:] = _register_extras()
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (RobotError, LogError, ValueError) as exc:
+        print(f"softtwin {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

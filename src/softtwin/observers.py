@@ -1,0 +1,207 @@
+"""State observers: TOF filter + module kinematics -> the pose of every platform.
+
+``rigid``
+    The paper's observer, kept exactly for comparison: its scalar Kalman filter (Q = 0.01,
+    R = 0.40 mm^2 per sample) and its rigid model (platform rotated about its centre, which sits
+    at the TOF height).
+``cc`` (default)
+    The gated, reading-proportional Kalman filter of :mod:`softtwin.filters` and the
+    constant-curvature model: the platform centre also moves sideways as the module bends, and the
+    TOF is read as a distance along the lower platform's axis to the upper platform's plane.
+
+Both run online (:meth:`Observer.update`, one sample at a time, for the server) and offline
+(:meth:`Observer.observe`, a whole log at once, vectorised over time). The two give the same
+numbers: the filters see the same readings in the same order, and the kinematics are the same
+functions.
+
+Inputs are in SI: TOF readings [m], roll/pitch [rad], times [s]; NaN means "no new reading".
+Between readings the TOF filter predicts (a random walk holds its value) and the IMU angles are
+held. Until every sensor has given a first reading the pose is unknown (NaN).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import kinematics as kin
+from .filters import GatedKalmanFilter, KalmanFilter
+from .robot import Robot
+
+
+@dataclass
+class Estimate:
+    """One observation of the robot.
+
+    Attributes
+    ----------
+    t : float [s]
+    pose : kinematics.Pose
+        Unbatched (p_upper (M, 3), ..., p_tip (3,)); NaN while not yet observable.
+    height : ndarray (M,) [m]
+        Filtered TOF heights (reading - offset).
+    roll, pitch : ndarray (M,) [rad]
+        The IMU angles used (held since their last reading).
+    valid : bool
+        Every sensor has given at least one reading.
+    """
+
+    t: float
+    pose: kin.Pose
+    height: np.ndarray
+    roll: np.ndarray
+    pitch: np.ndarray
+    valid: bool
+
+
+class Observer:
+    """Base class: a TOF filter per module and a kinematic model."""
+
+    name = "base"
+    description = ""
+
+    def __init__(self, robot: Robot):
+        self.robot = robot
+        self.geo = kin.Geometry.of(robot)
+        self.reset()
+
+    # --- what a subclass chooses -------------------------------------------------------------
+    def make_filter(self):
+        raise NotImplementedError
+
+    def model(self, h, roll, pitch) -> kin.Pose:
+        raise NotImplementedError
+
+    # --- online ------------------------------------------------------------------------------
+    def reset(self) -> None:
+        M = self.geo.n_modules
+        self.filters = [self.make_filter() for _ in range(M)]
+        self.roll = np.full(M, np.nan)
+        self.pitch = np.full(M, np.nan)
+        self.t = np.nan
+
+    def update(self, t, tof=None, roll=None, pitch=None) -> Estimate:
+        """Fuse the readings of one time step.
+
+        Parameters
+        ----------
+        t : float [s]
+        tof : array_like (M,) [m], optional
+            TOF readings (with their offset, as the sensor gives them); NaN = no new reading.
+        roll, pitch : array_like (M,) [rad], optional
+            IMU angles; NaN = no new reading.
+        """
+        self.t = float(t)
+        if tof is not None:
+            h = np.asarray(tof, dtype=float) - self.geo.tof_offset
+            for i, f in enumerate(self.filters):
+                if np.isfinite(h[i]):
+                    f.update(float(h[i]), self.t)
+        if roll is not None:
+            r = np.asarray(roll, dtype=float)
+            self.roll = np.where(np.isfinite(r), r, self.roll)
+        if pitch is not None:
+            p = np.asarray(pitch, dtype=float)
+            self.pitch = np.where(np.isfinite(p), p, self.pitch)
+        return self.estimate()
+
+    def estimate(self) -> Estimate:
+        """The current estimate (no new readings)."""
+        h = np.array([f.x for f in self.filters])
+        pose = self.model(h, self.roll, self.pitch)
+        valid = bool(np.all(np.isfinite(h)) and np.all(np.isfinite(self.roll)) and np.all(np.isfinite(self.pitch)))
+        return Estimate(self.t, pose, h, self.roll.copy(), self.pitch.copy(), valid)
+
+    # --- offline -----------------------------------------------------------------------------
+    def observe(self, t, tof, roll, pitch) -> tuple[kin.Pose, np.ndarray]:
+        """Observe a whole log at once; the result equals calling :meth:`update` row by row.
+
+        Parameters
+        ----------
+        t : ndarray (T,) [s]
+        tof, roll, pitch : ndarray (T, M) [m, rad, rad], NaN where a sensor gave no reading.
+
+        Returns
+        -------
+        pose : kinematics.Pose
+            Batched over T (NaN rows until every sensor has reported).
+        height : ndarray (T, M) [m]
+            Filtered heights.
+        """
+        self.reset()
+        t = np.asarray(t, dtype=float)
+        tof = np.asarray(tof, dtype=float)
+        T, M = tof.shape
+        h_raw = tof - self.geo.tof_offset
+        height = np.full((T, M), np.nan)
+        for i, f in enumerate(self.filters):
+            rows = np.flatnonzero(np.isfinite(h_raw[:, i]))
+            col = height[:, i]
+            # the filter runs only at this sensor's own samples (pure Python floats: fastest here)
+            for k, z, tk in zip(rows.tolist(), h_raw[rows, i].tolist(), t[rows].tolist()):
+                f.update(z, tk)
+                col[k] = f.x
+            height[:, i] = _hold(col)
+        roll_h = _hold(np.asarray(roll, dtype=float))
+        pitch_h = _hold(np.asarray(pitch, dtype=float))
+        self.roll, self.pitch = roll_h[-1].copy(), pitch_h[-1].copy()
+        self.t = float(t[-1]) if T else np.nan
+        return self.model(height, roll_h, pitch_h), height
+
+
+def _hold(a: np.ndarray) -> np.ndarray:
+    """Sample-and-hold along axis 0: each NaN takes the last finite value above it."""
+    a = np.asarray(a, dtype=float)
+    idx = np.where(np.isfinite(a), np.arange(a.shape[0]).reshape((-1,) + (1,) * (a.ndim - 1)), -1)
+    idx = np.maximum.accumulate(idx, axis=0)
+    out = np.take_along_axis(a, np.maximum(idx, 0), axis=0)
+    return np.where(idx >= 0, out, np.nan)
+
+
+class RigidObserver(Observer):
+    """The paper's observer: scalar Kalman filter (Q = 0.01, R = 0.40 mm^2) + rigid model."""
+
+    name = "rigid"
+    description = "the paper's: Kalman filter Q=0.01, R=0.40 mm^2; platform rotates about its centre at the TOF height"
+
+    def make_filter(self):
+        return KalmanFilter()
+
+    def model(self, h, roll, pitch):
+        return kin.rigid_from_sensors(self.geo, h, roll, pitch)
+
+
+class CurvatureObserver(Observer):
+    """Gated reading-proportional Kalman filter + constant-curvature module model (default)."""
+
+    name = "cc"
+    description = "gated Kalman filter (sigma 2.95 % of the reading) + constant-curvature modules"
+
+    def __init__(self, robot: Robot, **filter_args):
+        self.filter_args = filter_args
+        sensors = robot.table("sensors")
+        self.filter_args.setdefault("sigma_rel", sensors["tof_sigma_rel"])
+        super().__init__(robot)
+
+    def make_filter(self):
+        return GatedKalmanFilter(**self.filter_args)
+
+    def model(self, h, roll, pitch):
+        return kin.cc_from_sensors(self.geo, h, roll, pitch)
+
+
+OBSERVERS: dict[str, type[Observer]] = {"cc": CurvatureObserver, "rigid": RigidObserver}
+DEFAULT_OBSERVER = "cc"
+
+
+def make_observer(name: str, robot: Robot) -> Observer:
+    """An observer by name (``cc``, ``rigid``); ValueError naming the choices otherwise."""
+    try:
+        cls = OBSERVERS[name]
+    except KeyError:
+        raise ValueError(f"unknown observer {name!r}; choose one of {', '.join(OBSERVERS)}") from None
+    return cls(robot)
+
+
+__all__ = ["CurvatureObserver", "DEFAULT_OBSERVER", "Estimate", "OBSERVERS", "Observer", "RigidObserver", "make_observer"]

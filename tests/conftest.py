@@ -1,0 +1,27 @@
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+ROBOTS = REPO / "robots"
+
+
+def peter_data_dir() -> Path:
+    """The real PETER measurements: $SOFTTWIN_PETER_DATA or ../shared/data/peter."""
+    return Path(os.environ.get("SOFTTWIN_PETER_DATA", REPO.parent / "shared" / "data" / "peter"))
+
+
+@pytest.fixture
+def peter():
+    from softtwin.robot import load_robot
+
+    return load_robot(ROBOTS / "peter.toml")
+
+
+@pytest.fixture
+def peter_data():
+    d = peter_data_dir()
+    if not d.is_dir():
+        pytest.skip(f"real PETER data not found at {d} (set SOFTTWIN_PETER_DATA)")
+    return d
