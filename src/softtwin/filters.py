@@ -102,6 +102,7 @@ class GatedKalmanFilter:
         self.t = math.nan
         self._rejected = 0
         self._side = 0
+        self._sum = 0.0
         self.rejections = 0
 
     @property
@@ -134,16 +135,22 @@ class GatedKalmanFilter:
         S = self.P + R
         if nu * nu > self.gate * self.gate * S:
             side = 1 if nu > 0 else -1
-            self._rejected = self._rejected + 1 if side == self._side else 1
+            if side == self._side:
+                self._rejected += 1
+                self._sum += z
+            else:
+                self._rejected, self._sum = 1, z
             self._side = side
             self.rejections += 1
             if self._rejected >= self.step_after:
-                # two rejections in a row on the same side: a real step, not an outlier
-                self.x, self.P = z, R
-                self._rejected, self._side = 0, 0
+                # rejections in a row on the same side: a real step, not an outlier; restart
+                # from the mean of the rejected readings (one raw reading is too noisy)
+                self.x = self._sum / self._rejected
+                self.P = R / self._rejected
+                self._rejected, self._side, self._sum = 0, 0, 0.0
                 return STEP
             return REJECTED
-        self._rejected, self._side = 0, 0
+        self._rejected, self._side, self._sum = 0, 0, 0.0
         K = self.P / S  # K = P / (P + R)
         self.x += K * nu  # x = x + K nu
         self.P *= 1.0 - K  # P = (1 - K) P

@@ -291,24 +291,32 @@ def _chain(geo: Geometry, batch: tuple, local) -> Pose:
         R_all, p_all, l_all = local
         local = lambda i, R_B: (R_all[..., i, :, :], p_all[..., i, :], geo.module_lengths(l_all, i))  # noqa: E731
     M = geo.n_modules
-    p_lower = np.empty(batch + (M, 3))
-    R_lower = np.empty(batch + (M, 3, 3))
-    p_upper = np.empty(batch + (M, 3))
-    R_upper = np.empty(batch + (M, 3, 3))
-    lengths = np.empty(batch + (geo.n_actuators,))
+    # module-major storage: each module's results are written contiguously (a strided write per
+    # module into a (..., M, 3, 3) array costs more than the kinematics on long logs)
+    p_lower = np.empty((M,) + batch + (3,))
+    R_lower = np.empty((M,) + batch + (3, 3))
+    p_upper = np.empty((M,) + batch + (3,))
+    R_upper = np.empty((M,) + batch + (3, 3))
+    lengths = []
     R_B = np.broadcast_to(np.eye(3), batch + (3, 3))
     p_B = np.zeros(batch + (3,))
     for i in range(M):
         R_rel, p_rel, l = local(i, R_B)
         R_U = R_B @ R_rel
         p_U = p_B + np.einsum("...ij,...j->...i", R_B, p_rel)
-        p_lower[..., i, :], R_lower[..., i, :, :] = p_B, R_B
-        p_upper[..., i, :], R_upper[..., i, :, :] = p_U, R_U
-        lengths[..., geo.offsets[i] : geo.offsets[i + 1]] = l
+        p_lower[i], R_lower[i], p_upper[i], R_upper[i] = p_B, R_B, p_U, R_U
+        lengths.append(l)
         R_B = R_U
         p_B = p_U + geo.height[i] * R_U[..., :, 2]  # x_{i+1}^base = x_i + d n
-    p_tip = p_upper[..., M - 1, :] + geo.tool_offset * R_upper[..., M - 1, :, 2]
-    return Pose(p_lower, R_lower, p_upper, R_upper, p_tip, lengths)
+    p_tip = p_upper[M - 1] + geo.tool_offset * R_upper[M - 1][..., :, 2]
+    return Pose(
+        np.moveaxis(p_lower, 0, -2),
+        np.moveaxis(R_lower, 0, -3),
+        np.moveaxis(p_upper, 0, -2),
+        np.moveaxis(R_upper, 0, -3),
+        p_tip,
+        np.concatenate(lengths, axis=-1),
+    )
 
 
 def _sensor_normal_rel(geo: Geometry, i, R_B, roll, pitch):

@@ -11,7 +11,6 @@ reason; nothing is returned half-read.
 
 from __future__ import annotations
 
-import io
 import math
 import re
 from dataclasses import dataclass
@@ -20,7 +19,7 @@ import numpy as np
 
 _SENSOR_RE = re.compile(r"^m([1-9][0-9]*)_(tof_mm|roll_deg|pitch_deg)$")
 _KINDS = ("tof_mm", "roll_deg", "pitch_deg")
-_EMPTY = -1.2345678901234567e300  # stands for an empty cell in the fast parse
+_SUSPECT = re.compile(r"[^0-9eE+\-., \t\r]")
 
 
 class LogError(ValueError):
@@ -120,6 +119,24 @@ def _slow_parse(lines: list[str], source: str, ncols: int, names: list[str]) -> 
     return data
 
 
+def _fast_parse(lines: list[str], ncols: int) -> np.ndarray | None:
+    """numpy's C conversion of the whole table; None when anything is unusual (the slow path
+    then finds and names the problem)."""
+    if any(line.count(",") != ncols - 1 for line in lines):
+        return None
+    text = ",".join(lines)
+    if _SUSPECT.search(text):
+        return None  # nan/inf spelled out, or anything but digits, signs, dots, exponents
+    cells = text.split(",")
+    if any(c == "" for c in cells[::ncols]):
+        return None  # an empty time
+    try:
+        data = np.array([c or "nan" for c in cells], dtype=float)
+    except ValueError:
+        return None
+    return data.reshape(len(lines), ncols)
+
+
 def parse_sensor_csv(text: str, source: str = "<sensors>", n_modules: int | None = None) -> SensorLog:
     """Parse a sensor log.
 
@@ -152,19 +169,7 @@ def parse_sensor_csv(text: str, source: str = "<sensors>", n_modules: int | None
             raise LogError(source, r + 2, None, "empty line")
     data = None
     if body:
-        # fast path: numpy's C parser, with empty cells replaced by a sentinel
-        filled = re.sub(r"(?<=,)(?=,|$)|^(?=,)", repr(_EMPTY), "\n".join(body), flags=re.M)
-        try:
-            data = np.loadtxt(io.StringIO(filled), delimiter=",", ndmin=2, dtype=float)
-            if data.shape[1] != ncols or not np.all(np.isfinite(data)):
-                data = None
-        except ValueError:
-            data = None
-        if data is not None:
-            if np.any(data[:, 0] == _EMPTY):
-                data = None  # an empty time: let the slow path name it
-            else:
-                data[data == _EMPTY] = np.nan
+        data = _fast_parse(body, ncols)
         if data is None:
             data = _slow_parse(body, source, ncols, names)
     else:
@@ -224,17 +229,11 @@ def format_pose_csv(t, p_upper, p_tip) -> str:
 
 
 def _format_rows(header: list[str], data: np.ndarray, fmts: list[str]) -> str:
-    fmt = ",".join(fmts)
-    out = [",".join(header)]
-    finite = np.isfinite(data)
-    full = finite.all(axis=1)
-    rows = data.tolist()
-    for r, row in enumerate(rows):
-        if full[r]:
-            out.append(fmt % tuple(row))
-        else:
-            out.append(",".join("" if not finite[r, c] else f % v for c, (f, v) in enumerate(zip(fmts, row))))
-    return "\n".join(out) + "\n"
+    fmt = ",".join(fmts) + "\n"
+    # one formatting call for the whole table (the loop runs in C); NaN cells print as "nan",
+    # which no number contains, and become empty cells
+    text = (fmt * len(data)) % tuple(data.ravel().tolist())
+    return ",".join(header) + "\n" + text.replace("nan", "")
 
 
 __all__ = [

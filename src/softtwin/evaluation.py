@@ -1,0 +1,207 @@
+"""Observer evaluation: trajectories, ground truth, and the paper's error table.
+
+The paper's experiment samples the observer every 100 ms for a minute against motion capture and
+reports, per axis X and Y and "Global", MAE, RMSE, standard deviation, maximum, Q1 and Q3 in mm.
+Its figures pin the definitions down: Global RMSE^2 = X RMSE^2 + Y RMSE^2 (4.68^2 = 3.04^2 +
+3.56^2), so "Global" is the horizontal error sqrt(e_x^2 + e_y^2); and Global std^2 = RMSE^2 -
+MAE^2 (2.54^2 = 4.68^2 - 3.93^2), so the std is that of the error itself (signed on an axis, the
+norm for Global). Q1, Q3 and the maximum are of absolute errors. We add two rows the paper does
+not have: Z and 3D (the norm of the whole error vector).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import kinematics as kin
+
+TABLE_ROWS = ("X", "Y", "Global", "Z", "3D")
+TABLE_KEYS = ("mae", "rmse", "std", "max", "q1", "q3")
+
+
+def error_table(estimate, truth) -> dict[str, dict[str, float]]:
+    """The paper's error table.
+
+    Parameters
+    ----------
+    estimate, truth : ndarray (T, 3) [m]
+        Observed and true positions at the same instants.
+
+    Returns
+    -------
+    dict
+        ``{"X": {"mae": ..., "rmse": ..., "std": ..., "max": ..., "q1": ..., "q3": ...}, "Y": ...,
+        "Global": ..., "Z": ..., "3D": ...}`` in mm.
+    """
+    e = (np.asarray(estimate, dtype=float) - np.asarray(truth, dtype=float)) * 1e3
+    errors = {
+        "X": e[:, 0],
+        "Y": e[:, 1],
+        "Global": np.hypot(e[:, 0], e[:, 1]),
+        "Z": e[:, 2],
+        "3D": np.linalg.norm(e, axis=1),
+    }
+    out = {}
+    for row, err in errors.items():
+        a = np.abs(err)
+        out[row] = {
+            "mae": float(a.mean()),
+            "rmse": float(np.sqrt(np.mean(err**2))),
+            "std": float(err.std()),
+            "max": float(a.max()),
+            "q1": float(np.percentile(a, 25)),
+            "q3": float(np.percentile(a, 75)),
+        }
+    return out
+
+
+def format_table(table: dict, robot_length_m: float | None = None) -> str:
+    """The error table as text, in mm (and in % of the robot length when given)."""
+    head = f"{'':8s}" + "".join(f"{k.upper():>9s}" for k in TABLE_KEYS)
+    lines = [head]
+    for row in TABLE_ROWS:
+        if row in table:
+            lines.append(f"{row:8s}" + "".join(f"{table[row][k]:9.2f}" for k in TABLE_KEYS))
+    if robot_length_m:
+        L = robot_length_m * 1e3
+        lines.append(f"(mm; robot length {L:.1f} mm: Global MAE = {100 * table['Global']['mae'] / L:.2f} %)")
+    return "\n".join(lines)
+
+
+def lengths_trajectory(geo: kin.Geometry, t, seed: int = 0, reach: float = 0.95):
+    """A smooth trajectory of actuator lengths that sweeps the workspace out to its boundary.
+
+    Each actuator follows a sum of three sinusoids (periods 6-40 s, random phases) scaled so that
+    it spans ``reach`` of its [length_min, length_max] range.
+
+    Parameters
+    ----------
+    t : ndarray (T,) [s]
+
+    Returns
+    -------
+    ndarray (T, N) [m]
+    """
+    rng = np.random.default_rng(seed)
+    t = np.asarray(t, dtype=float)
+    N = geo.n_actuators
+    periods = rng.uniform(6.0, 40.0, (3, N))
+    phases = rng.uniform(0, 2 * np.pi, (3, N))
+    weights = rng.uniform(0.5, 1.0, (3, N))
+    u = np.sum(weights[:, None, :] * np.sin(2 * np.pi * t[None, :, None] / periods[:, None, :] + phases[:, None, :]), axis=0)
+    u = u / np.sum(weights, axis=0)  # in [-1, 1]
+    u = u / max(np.max(np.abs(u)), 1e-12)
+    lo, hi = geo.flat_limits()
+    mid, half = (lo + hi) / 2, (hi - lo) / 2
+    return mid + reach * half * u
+
+
+__all__ = ["TABLE_KEYS", "TABLE_ROWS", "error_table", "format_table", "lengths_trajectory"]
+
+
+# --- TOF filters on the real step responses ---------------------------------------------------
+
+def run_filter(filt, t, z) -> np.ndarray:
+    """Filtered values after each reading.
+
+    Parameters
+    ----------
+    filt : KalmanFilter or GatedKalmanFilter
+    t, z : ndarray (K,) [s, m]
+    """
+    out = np.empty(len(z))
+    for k, (tk, zk) in enumerate(zip(np.asarray(t, float).tolist(), np.asarray(z, float).tolist())):
+        filt.update(zk, tk)
+        out[k] = filt.x
+    return out
+
+
+def zero_phase_reference(t, z, cutoff_hz: float = 0.6) -> np.ndarray:
+    """Zero-phase low-pass of the raw readings: 2nd-order Butterworth run forwards and backwards.
+
+    The cutoff keeps PETER's fastest real motion (a fill with tau_in = 0.93 s, -3 dB at 0.17 Hz)
+    and removes most of the sensor noise (white up to 3.5 Hz at 7 Hz sampling).
+    """
+    from scipy.signal import butter, filtfilt
+
+    fs = 1.0 / np.median(np.diff(t))
+    b, a = butter(2, cutoff_hz, fs=fs)
+    return filtfilt(b, a, z)
+
+
+def step_lags(t, reference, filtered, starts, min_step: float = 4e-3) -> list[float]:
+    """Lag to 90 % of each step [s]: when the filter crosses 90 % of the step, minus when the
+    reference does. A step starts at a command time and ends at the reference's extremum before
+    the next command; steps smaller than ``min_step`` [m] are ignored. A filter that has not
+    crossed by the next command scores the whole wait (a lower bound of its lag).
+    """
+    lags = []
+    starts = np.sort(np.asarray(starts, dtype=float))
+    ends = np.append(starts[1:], t[-1])
+    for s0, s1 in zip(starts, ends):
+        before = (t >= s0 - 1.0) & (t < s0)
+        during = (t >= s0) & (t < s1)
+        if before.sum() < 2 or during.sum() < 3:
+            continue
+        y0 = np.median(reference[before])
+        seg_t, seg_r, seg_f = t[during], reference[during], filtered[during]
+        j = int(np.argmax(np.abs(seg_r - y0)))
+        step = seg_r[j] - y0
+        if abs(step) < min_step:
+            continue
+        level = y0 + 0.9 * step
+        past = (seg_r - level) * np.sign(step) >= 0
+        past_f = (seg_f - level) * np.sign(step) >= 0
+        if not past.any():
+            continue
+        # a filter that never gets there before the next command scores the whole wait (a bound)
+        t_f = seg_t[np.argmax(past_f)] if past_f.any() else seg_t[-1]
+        lags.append(float(t_f - seg_t[np.argmax(past)]))
+    return lags
+
+
+def compare_filters(logs, filters: dict) -> dict:
+    """RMS against the zero-phase reference and lag to 90 % of a step, per file and overall.
+
+    Parameters
+    ----------
+    logs : list of peterdata.StepResponseLog
+    filters : dict name -> callable returning a fresh filter
+
+    Returns
+    -------
+    dict
+        ``{"files": {file: {name: {"rms_mm", "lag90_s"}}}, "overall": {name: {"rms_mm",
+        "lag90_s", "steps"}}}``; "raw" is the unfiltered readings. Overall RMS pools every
+        sample; overall lag is the median over every step.
+    """
+    names = ["raw", *filters]
+    sq = {n: [] for n in names}
+    lags = {n: [] for n in names}
+    files = {}
+    for log in logs:
+        live = log.live
+        t, z = log.t_s[live], log.tof_m[live]
+        if len(t) < 20:
+            continue
+        ref = zero_phase_reference(t, z)
+        outs = {"raw": z, **{n: run_filter(make(), t, z) for n, make in filters.items()}}
+        files[log.name] = {}
+        for n, y in outs.items():
+            e2 = (y - ref) ** 2
+            sq[n].append(e2)
+            ls = step_lags(t, ref, y, log.inflate_start_s)
+            lags[n] += ls
+            files[log.name][n] = {
+                "rms_mm": float(np.sqrt(e2.mean()) * 1e3),
+                "lag90_s": float(np.median(ls)) if ls else float("nan"),
+            }
+    overall = {
+        n: {
+            "rms_mm": float(np.sqrt(np.concatenate(sq[n]).mean()) * 1e3),
+            "lag90_s": float(np.median(lags[n])) if lags[n] else float("nan"),
+            "steps": len(lags[n]),
+        }
+        for n in names
+    }
+    return {"files": files, "overall": overall}

@@ -1,0 +1,73 @@
+import numpy as np
+import pytest
+
+from softtwin import kinematics as kin
+from softtwin.evaluation import lengths_trajectory
+from softtwin.observers import OBSERVERS, make_observer
+
+
+def noisy_log(robot, seed=0, duration=10.0):
+    """A quick 100 Hz log: TOF every ~14th row with noise, IMU every row with noise."""
+    geo = kin.Geometry.of(robot)
+    rng = np.random.default_rng(seed)
+    t = np.arange(0, duration, 0.01)
+    truth = kin.fk_lengths(geo, lengths_trajectory(geo, t, seed), 0.3)
+    tof, roll, pitch = kin.sensor_readings(geo, truth)
+    tof = np.round(tof * (1 + 0.0295 * rng.standard_normal(tof.shape)), 3)
+    tof[np.arange(len(t)) % 14 != 0] = np.nan
+    roll = roll + np.deg2rad(0.1) * rng.standard_normal(roll.shape)
+    pitch = pitch + np.deg2rad(0.1) * rng.standard_normal(pitch.shape)
+    return t, tof, roll, pitch, truth
+
+
+@pytest.mark.parametrize("name", list(OBSERVERS))
+def test_batch_and_online_observation_agree(peter, name):
+    t, tof, roll, pitch, _ = noisy_log(peter)
+    batch, heights = make_observer(name, peter).observe(t, tof, roll, pitch)
+    online = make_observer(name, peter)
+    for k in range(len(t)):
+        est = online.update(t[k], tof[k], roll[k], pitch[k])
+        assert np.allclose(est.pose.p_tip, batch.p_tip[k], atol=1e-12, equal_nan=True)
+        assert np.allclose(est.height, heights[k], atol=1e-15, equal_nan=True)
+
+
+def test_pose_is_unknown_until_every_sensor_has_reported(peter):
+    obs = make_observer("cc", peter)
+    est = obs.update(0.0, tof=[0.05, np.nan], roll=[0.0, 0.0], pitch=[0.0, 0.0])
+    assert not est.valid and np.all(np.isnan(est.pose.p_tip))
+    est = obs.update(0.01, tof=[np.nan, 0.05])
+    assert est.valid and np.all(np.isfinite(est.pose.p_tip))
+
+
+def test_imu_angles_are_held_through_empty_cells(peter):
+    obs = make_observer("cc", peter)
+    obs.update(0.0, tof=[0.05, 0.05], roll=[0.1, 0.0], pitch=[0.0, 0.0])
+    est = obs.update(0.01, tof=[np.nan, np.nan], roll=[np.nan, np.nan], pitch=[np.nan, np.nan])
+    assert est.roll[0] == 0.1
+
+
+def test_rigid_observer_reproduces_the_papers_equations_on_settled_noise_free_input(peter):
+    geo = kin.Geometry.of(peter)
+    h, roll, pitch = np.array([0.052, 0.048]), np.array([0.08, -0.05]), np.array([-0.04, 0.1])
+    expect = kin.rigid_from_sensors(geo, h, roll, pitch)
+    T = 200  # held long enough (about 30 s of TOF at 7 Hz) for the filter to settle
+    t = np.arange(T) / 7.0
+    obs = make_observer("rigid", peter)
+    pose, _ = obs.observe(t, np.tile(h, (T, 1)), np.tile(roll, (T, 1)), np.tile(pitch, (T, 1)))
+    assert np.max(np.abs(pose.p_tip[-1] - expect.p_tip)) < 1e-5  # 0.01 mm
+    assert np.max(np.abs(pose.p_upper[-1] - expect.p_upper)) < 1e-5
+
+
+def test_default_observer_is_exact_on_noise_free_constant_curvature_input(peter):
+    geo = kin.Geometry.of(peter)
+    lo, hi = geo.flat_limits()
+    L = lo + np.array([0.1, 0.9, 0.5, 0.8, 0.2, 0.3]) * (hi - lo)
+    truth = kin.fk_lengths(geo, L)
+    tof, roll, pitch = kin.sensor_readings(geo, truth)
+    pose, _ = make_observer("cc", peter).observe(np.arange(5) / 7, np.tile(tof, (5, 1)), np.tile(roll, (5, 1)), np.tile(pitch, (5, 1)))
+    assert np.allclose(pose.p_tip[-1], truth.p_tip, atol=1e-9)
+
+
+def test_unknown_observer_names_the_choices(peter):
+    with pytest.raises(ValueError, match="unknown observer 'kalman'; choose one of cc, rigid"):
+        make_observer("kalman", peter)
