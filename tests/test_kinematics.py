@@ -194,3 +194,16 @@ def test_kinematics_handle_many_modules_and_time_batches():
     assert pose.p_upper.shape == (7, 4, 9, 3) and pose.p_tip.shape == (7, 4, 3)
     single = kin.fk_lengths(geo, L[3, 2])
     assert np.allclose(single.p_tip, pose.p_tip[3, 2])
+
+
+@pytest.mark.parametrize("robot_file", ["peter.toml", "square-4.toml", "peter-5.toml"])
+def test_one_sample_models_equal_the_vectorised_ones(robot_file):
+    geo = kin.Geometry.of(load_robot(ROBOTS / robot_file))
+    rng = np.random.default_rng(3)
+    M = geo.n_modules
+    for _ in range(20):
+        h, roll, pitch = rng.uniform(0.045, 0.06, M), rng.uniform(-0.3, 0.3, M), rng.uniform(-0.3, 0.3, M)
+        for one, many in ((kin.cc_from_sensors_1, kin.cc_from_sensors), (kin.rigid_from_sensors_1, kin.rigid_from_sensors)):
+            a, b = one(geo, h, roll, pitch), many(geo, h, roll, pitch)
+            for field in ("p_lower", "R_lower", "p_upper", "R_upper", "p_tip", "lengths"):
+                assert np.allclose(getattr(a, field), getattr(b, field), atol=1e-12), field

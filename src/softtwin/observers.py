@@ -71,6 +71,11 @@ class Observer:
         raise NotImplementedError
 
     def model(self, h, roll, pitch) -> kin.Pose:
+        """The kinematic model, vectorised: h, roll, pitch (..., M)."""
+        raise NotImplementedError
+
+    def model_1(self, h, roll, pitch) -> kin.Pose:
+        """The same model for one sample (the online path)."""
         raise NotImplementedError
 
     # --- online ------------------------------------------------------------------------------
@@ -109,7 +114,7 @@ class Observer:
     def estimate(self) -> Estimate:
         """The current estimate (no new readings)."""
         h = np.array([f.x for f in self.filters])
-        pose = self.model(h, self.roll, self.pitch)
+        pose = self.model_1(h, self.roll, self.pitch)
         valid = bool(np.all(np.isfinite(h)) and np.all(np.isfinite(self.roll)) and np.all(np.isfinite(self.pitch)))
         return Estimate(self.t, pose, h, self.roll.copy(), self.pitch.copy(), valid)
 
@@ -171,6 +176,9 @@ class RigidObserver(Observer):
     def model(self, h, roll, pitch):
         return kin.rigid_from_sensors(self.geo, h, roll, pitch)
 
+    def model_1(self, h, roll, pitch):
+        return kin.rigid_from_sensors_1(self.geo, h, roll, pitch)
+
 
 class CurvatureObserver(Observer):
     """Gated reading-proportional Kalman filter + constant-curvature module model (default)."""
@@ -189,6 +197,9 @@ class CurvatureObserver(Observer):
 
     def model(self, h, roll, pitch):
         return kin.cc_from_sensors(self.geo, h, roll, pitch)
+
+    def model_1(self, h, roll, pitch):
+        return kin.cc_from_sensors_1(self.geo, h, roll, pitch)
 
 
 OBSERVERS: dict[str, type[Observer]] = {"cc": CurvatureObserver, "rigid": RigidObserver}
