@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $@
 
 run: setup
-	$(VENV)/bin/softtwin observe --robot robots/peter.toml examples/peter-sensors.csv
+	$(VENV)/bin/softtwin observe --robot robots/peter.toml --tare-s 1.5 examples/peter-sensors.csv
 
 test: setup test-python test-firmware test-web
 

@@ -3,9 +3,10 @@
 Prints, for robots of 2, 9 and 100 modules:
 - offline throughput of the whole `softtwin observe` process (parse CSV, filter, kinematics,
   write CSV), in module-samples per second;
-- the same log through a straightforward per-sample loop (Observer.update row by row), and the
-  speed-up of the offline path over it;
-- latency of one online update (median and p99), as the server runs it per sensor frame.
+- the same log through a straightforward per-sample loop (filters, then the vectorised
+  kinematics called on one row at a time), and the speed-up of the offline path over it;
+- latency of one online update (Observer.update, the server's path: plain-float kinematics),
+  median and p99.
 
 Usage: python benchmarks/bench_observe.py [--rows N]
 """
@@ -70,15 +71,19 @@ def main() -> None:
             t0 = time.perf_counter()
             subprocess.run(exe + ["observe", "--robot", str(robot_path), "-o", str(out_path), str(log_path)], check=True, env=env)
             offline = rows * M / (time.perf_counter() - t0)
-            obs = make_observer("cc", robot)
-            n_loop = min(rows, 3000)
-            lat = np.empty(n_loop)
+            n_loop = min(rows, 2000)
+            naive = make_observer("cc", robot)
+            naive.model_1 = naive.model  # the straightforward loop: numpy kinematics per row
             t0 = time.perf_counter()
+            for k in range(n_loop):
+                naive.update(t[k], tof[k], roll[k], pitch[k])
+            loop = n_loop * M / (time.perf_counter() - t0)
+            obs = make_observer("cc", robot)
+            lat = np.empty(n_loop)
             for k in range(n_loop):
                 s = time.perf_counter()
                 obs.update(t[k], tof[k], roll[k], pitch[k])
                 lat[k] = time.perf_counter() - s
-            loop = n_loop * M / (time.perf_counter() - t0)
             print(f"{M:7d} {rows:7d} {offline / 1e6:18.3f} {loop / 1e6:15.3f} {offline / loop:8.1f} {np.median(lat) * 1e6:15.0f} {np.percentile(lat, 99) * 1e6:9.0f}")
 
 

@@ -20,11 +20,11 @@ def noisy_log(robot, seed=0, duration=10.0):
     return t, tof, roll, pitch, truth
 
 
-@pytest.mark.parametrize("name", list(OBSERVERS))
-def test_batch_and_online_observation_agree(peter, name):
+@pytest.mark.parametrize("name, tare_s", [("cc", 0.0), ("rigid", 0.0), ("cc", 1.0), ("rigid", 1.0)])
+def test_batch_and_online_observation_agree(peter, name, tare_s):
     t, tof, roll, pitch, _ = noisy_log(peter)
-    batch, heights = make_observer(name, peter).observe(t, tof, roll, pitch)
-    online = make_observer(name, peter)
+    batch, heights = make_observer(name, peter, tare_s).observe(t, tof, roll, pitch)
+    online = make_observer(name, peter, tare_s)
     for k in range(len(t)):
         est = online.update(t[k], tof[k], roll[k], pitch[k])
         assert np.allclose(est.pose.p_tip, batch.p_tip[k], atol=1e-12, equal_nan=True)
@@ -71,3 +71,36 @@ def test_default_observer_is_exact_on_noise_free_constant_curvature_input(peter)
 def test_unknown_observer_names_the_choices(peter):
     with pytest.raises(ValueError, match="unknown observer 'kalman'; choose one of cc, rigid"):
         make_observer("kalman", peter)
+
+
+def test_tare_removes_a_constant_imu_bias(peter):
+    geo = kin.Geometry.of(peter)
+    t = np.arange(0, 4, 0.01)
+    L = np.tile(geo.flat_limits()[0], (len(t), 1))
+    L[t > 2, 0] += 0.008  # rest straight, then bend module 1
+    truth = kin.fk_lengths(geo, L)
+    tof, roll, pitch = kin.sensor_readings(geo, truth)
+    bias = np.deg2rad([0.8, -0.6])
+    for tare_s, limit in ((0.0, None), (1.0, 2e-5)):
+        pose, _ = make_observer("cc", peter, tare_s).observe(t, tof, roll + bias[0], pitch + bias[1])
+        err = np.linalg.norm(pose.p_tip[-1] - truth.p_tip[-1])
+        if limit is None:
+            assert err > 1e-3  # 0.8 deg at 110 mm: more than a millimetre off
+        else:
+            assert err < limit
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_default_observer_meets_its_accuracy_targets_on_a_richer_noisier_robot(peter, seed):
+    """Variable curvature (+-30 %), TOF 7 Hz with 2.9 % noise and outliers, IMU noise and bias."""
+    from softtwin.evaluation import observer_accuracy
+
+    cc, n = observer_accuracy(peter, "cc", seed=seed)
+    rigid, _ = observer_accuracy(peter, "rigid", seed=seed)
+    assert n == 580
+    print(f"seed {seed}: cc Global MAE {cc['Global']['mae']:.2f} mm, rigid {rigid['Global']['mae']:.2f} mm")
+    assert cc["Global"]["mae"] <= 1.7
+    assert cc["Global"]["mae"] <= 0.65 * rigid["Global"]["mae"]
+    assert cc["X"]["mae"] <= 0.8 and cc["Y"]["mae"] <= 0.8
+    assert cc["Global"]["max"] <= 5.0
+    assert 2.0 < rigid["Global"]["mae"] < 6.0  # the paper's observer shows the paper's few mm

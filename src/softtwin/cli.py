@@ -17,7 +17,7 @@ def _observe(args) -> int:
     from .sensorlog import format_pose_csv, read_sensor_csv
 
     robot = load_robot(args.robot)
-    observer = make_observer(args.observer, robot)
+    observer = make_observer(args.observer, robot, args.tare_s)
     log = read_sensor_csv(args.sensors, n_modules=robot.n_modules)
     pose, _ = observer.observe(log.t, log.tof, log.roll, log.pitch)
     text = format_pose_csv(log.t, pose.p_upper, pose.p_tip)
@@ -64,6 +64,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=DEFAULT_OBSERVER,
         choices=list(OBSERVERS),
         help=f"observer (default {DEFAULT_OBSERVER}; rigid = the paper's)",
+    )
+    obs.add_argument(
+        "--tare-s",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="the robot rests straight for the first S seconds: take the IMU readings there as zero (default 0: off)",
     )
     obs.add_argument("-o", "--output", help="output CSV file (default: standard output)")
     obs.add_argument("sensors", help="sensor log CSV")

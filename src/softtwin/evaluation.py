@@ -68,11 +68,13 @@ def format_table(table: dict, robot_length_m: float | None = None) -> str:
     return "\n".join(lines)
 
 
-def lengths_trajectory(geo: kin.Geometry, t, seed: int = 0, reach: float = 0.95):
+def lengths_trajectory(geo: kin.Geometry, t, seed: int = 0, reach: float = 0.95, rest_s: float = 0.0, ramp_s: float = 2.0):
     """A smooth trajectory of actuator lengths that sweeps the workspace out to its boundary.
 
     Each actuator follows a sum of three sinusoids (periods 6-40 s, random phases) scaled so that
-    it spans ``reach`` of its [length_min, length_max] range.
+    it spans ``reach`` of its [length_min, length_max] range. With ``rest_s`` > 0 the robot first
+    rests straight (every actuator at length_min, vented) for ``rest_s`` and then blends into
+    the motion over ``ramp_s`` (a smoothstep).
 
     Parameters
     ----------
@@ -93,7 +95,12 @@ def lengths_trajectory(geo: kin.Geometry, t, seed: int = 0, reach: float = 0.95)
     u = u / max(np.max(np.abs(u)), 1e-12)
     lo, hi = geo.flat_limits()
     mid, half = (lo + hi) / 2, (hi - lo) / 2
-    return mid + reach * half * u
+    L = mid + reach * half * u
+    if rest_s > 0:
+        x = np.clip((t - rest_s) / ramp_s, 0.0, 1.0)[:, None]
+        w = x * x * (3 - 2 * x)  # smoothstep from rest to the motion
+        L = lo + w * (L - lo)
+    return L
 
 
 __all__ = ["TABLE_KEYS", "TABLE_ROWS", "error_table", "format_table", "lengths_trajectory"]
@@ -205,3 +212,70 @@ def compare_filters(logs, filters: dict) -> dict:
         for n in names
     }
     return {"files": files, "overall": overall}
+
+
+# --- a noisy robot that is richer than the observers' model ----------------------------------
+
+def synthetic_run(robot, duration_s: float = 60.0, seed: int = 0, skew=None, reach: float = 0.95, rest_s: float = 2.0):
+    """Sensor log and ground truth of a robot following :func:`lengths_trajectory`.
+
+    The robot rests straight for ``rest_s`` (its calibration pose), then moves.
+    Ground truth: variable curvature (``twin.curvature_skew`` of the robot, or ``skew``); sensors:
+    the twin's models (``softtwin.twin.sensors``: TOF at its own ~7 Hz sample times with
+    reading-proportional noise, outliers while moving and whole-mm readings; IMU at 100 Hz with
+    noise, 1/16 deg steps and a constant bias per sensor), all from one seed.
+
+    Returns
+    -------
+    t : ndarray (T,) [s]
+        Row times: every IMU and TOF sample time, sorted.
+    tof, roll, pitch : ndarray (T, M) [m, rad, rad]
+        NaN where that sensor has no reading at that time.
+    truth : kinematics.Pose
+        True pose at every row time.
+    """
+    from .twin.sensors import ImuModel, SensorParams, TofModel
+
+    geo = kin.Geometry.of(robot)
+    M = geo.n_modules
+    rng = np.random.default_rng(seed)
+    params = SensorParams.from_table({k: v for k, v in robot.params.get("sensors", {}).items() if k in SensorParams.__dataclass_fields__})
+    tof_model, imu_model = TofModel(params), ImuModel(params)
+    t_imu = imu_model.sample_times(0.0, duration_s, rng)
+    t_tof = [tof_model.sample_times(0.0, duration_s, rng) for _ in range(M)]
+    t = np.unique(np.concatenate([t_imu, *t_tof]))
+    skew = robot.table("twin")["curvature_skew"] if skew is None else skew
+    lengths = lengths_trajectory(geo, t, seed, reach, rest_s)
+    truth = kin.fk_lengths(geo, lengths, skew)
+    tof_true, roll_true, pitch_true = kin.sensor_readings(geo, truth)
+    speed = np.abs(np.gradient(lengths, t, axis=0))  # actuator speeds [m/s]
+    tof = np.full((len(t), M), np.nan)
+    for i in range(M):
+        rows = np.searchsorted(t, t_tof[i])
+        moving = speed[rows, geo.offsets[i] : geo.offsets[i + 1]].max(axis=1) > 1e-3
+        tof[rows, i] = tof_model.measure(tof_true[rows, i], moving, rng)
+    rows = np.searchsorted(t, t_imu)
+    roll = np.full((len(t), M), np.nan)
+    pitch = np.full((len(t), M), np.nan)
+    roll[rows], pitch[rows] = imu_model.measure(roll_true[rows], pitch_true[rows], rng, imu_model.draw_bias(M, rng))
+    return t, tof, roll, pitch, truth
+
+
+def observer_accuracy(robot, observer: str, duration_s: float = 60.0, period_s: float = 0.1, seed: int = 0, settle_s: float = 2.0, tare_s: float = 1.5):
+    """The paper's experiment on :func:`synthetic_run`: the tip every ``period_s`` after ``settle_s``.
+
+    The observer tares its IMUs on the first ``tare_s`` (the robot rests straight for 2 s).
+
+    Returns
+    -------
+    table : dict
+        :func:`error_table` of the tip.
+    samples : int
+    """
+    from .observers import make_observer
+
+    t, tof, roll, pitch, truth = synthetic_run(robot, duration_s, seed)
+    pose, _ = make_observer(observer, robot, tare_s).observe(t, tof, roll, pitch)
+    instants = np.arange(settle_s, duration_s, period_s)
+    rows = np.searchsorted(t, instants, side="right") - 1  # the estimate in force at each instant
+    return error_table(pose.p_tip[rows], truth.p_tip[rows]), len(rows)

@@ -56,14 +56,26 @@ class Estimate:
 
 
 class Observer:
-    """Base class: a TOF filter per module and a kinematic model."""
+    """Base class: a TOF filter per module and a kinematic model.
+
+    Parameters
+    ----------
+    robot : Robot
+    tare_s : float [s]
+        IMU calibration pose ("tare"): the robot is at rest and straight for the first ``tare_s``
+        seconds of the stream (vented actuators are all at their rest length); the mean IMU
+        normal over that window is taken as "straight" and removed from every later reading.
+        This removes each IMU's constant mounting bias and a tilted base (the real PETER data
+        are angles relative to a calibration pose too). 0 (default) = readings used as they are.
+    """
 
     name = "base"
     description = ""
 
-    def __init__(self, robot: Robot):
+    def __init__(self, robot: Robot, tare_s: float = 0.0):
         self.robot = robot
         self.geo = kin.Geometry.of(robot)
+        self.tare_s = float(tare_s)
         self.reset()
 
     # --- what a subclass chooses -------------------------------------------------------------
@@ -85,6 +97,9 @@ class Observer:
         self.roll = np.full(M, np.nan)
         self.pitch = np.full(M, np.nan)
         self.t = np.nan
+        self.t0 = np.nan  # time of the first update
+        self._tare_sum = np.zeros((M, 3))
+        self.R_tare = None  # (M, 3, 3): rotation of each IMU's calibration pose, once known
 
     def update(self, t, tof=None, roll=None, pitch=None) -> Estimate:
         """Fuse the readings of one time step.
@@ -98,18 +113,31 @@ class Observer:
             IMU angles; NaN = no new reading.
         """
         self.t = float(t)
+        if not np.isfinite(self.t0):
+            self.t0 = self.t
         if tof is not None:
             h = np.asarray(tof, dtype=float) - self.geo.tof_offset
             for i, f in enumerate(self.filters):
                 if np.isfinite(h[i]):
                     f.update(float(h[i]), self.t)
-        if roll is not None:
-            r = np.asarray(roll, dtype=float)
+        if roll is not None or pitch is not None:
+            M = self.geo.n_modules
+            r = np.full(M, np.nan) if roll is None else np.asarray(roll, dtype=float)
+            p = np.full(M, np.nan) if pitch is None else np.asarray(pitch, dtype=float)
+            if self.tare_s > 0:
+                r, p = self._tare_online(r, p)
             self.roll = np.where(np.isfinite(r), r, self.roll)
-        if pitch is not None:
-            p = np.asarray(pitch, dtype=float)
             self.pitch = np.where(np.isfinite(p), p, self.pitch)
         return self.estimate()
+
+    def _tare_online(self, r, p):
+        if self.R_tare is None and self.t - self.t0 < self.tare_s:
+            n = kin.normal_from_roll_pitch(r, p)
+            self._tare_sum += np.where(np.isfinite(n), n, 0.0)
+            return r, p
+        if self.R_tare is None:
+            self.R_tare = _tare_rotation(self._tare_sum)
+        return _untare(self.R_tare, r, p)
 
     def estimate(self) -> Estimate:
         """The current estimate (no new readings)."""
@@ -148,11 +176,39 @@ class Observer:
                 f.update(z, tk)
                 col[k] = f.x
             height[:, i] = _hold(col)
-        roll_h = _hold(np.asarray(roll, dtype=float))
-        pitch_h = _hold(np.asarray(pitch, dtype=float))
+        roll, pitch = np.asarray(roll, dtype=float), np.asarray(pitch, dtype=float)
+        if self.tare_s > 0 and T:
+            self.t0 = t[0]
+            window = t - t[0] < self.tare_s
+            n = kin.normal_from_roll_pitch(roll[window], pitch[window])
+            sums = np.zeros((M, 3))
+            for row in np.where(np.isfinite(n), n, 0.0):  # summed in row order, as online
+                sums += row
+            if (~window).any():
+                self.R_tare = _tare_rotation(sums)
+                roll, pitch = roll.copy(), pitch.copy()
+                roll[~window], pitch[~window] = _untare(self.R_tare, roll[~window], pitch[~window])
+            else:
+                self._tare_sum = sums
+        roll_h = _hold(roll)
+        pitch_h = _hold(pitch)
         self.roll, self.pitch = roll_h[-1].copy(), pitch_h[-1].copy()
         self.t = float(t[-1]) if T else np.nan
         return self.model(height, roll_h, pitch_h), height
+
+
+def _tare_rotation(normal_sums: np.ndarray) -> np.ndarray:
+    """No-twist rotations (M, 3, 3) taking e_z to each IMU's mean normal at the calibration pose."""
+    norm = np.linalg.norm(normal_sums, axis=-1, keepdims=True)
+    n0 = np.where(norm > 0, normal_sums / np.where(norm > 0, norm, 1.0), [0.0, 0.0, 1.0])
+    return kin.bend_rotation(*kin.curvature_from_normal(n0))
+
+
+def _untare(R_tare, roll, pitch):
+    """Roll/pitch of the readings' normals seen from the calibration pose: n' = R_tare^T n."""
+    n = kin.normal_from_roll_pitch(roll, pitch)
+    n = np.einsum("...mji,...mj->...mi", R_tare, n)
+    return kin.roll_pitch_from_normal(n)
 
 
 def _hold(a: np.ndarray) -> np.ndarray:
@@ -186,11 +242,11 @@ class CurvatureObserver(Observer):
     name = "cc"
     description = "gated Kalman filter (sigma 2.95 % of the reading) + constant-curvature modules"
 
-    def __init__(self, robot: Robot, **filter_args):
+    def __init__(self, robot: Robot, tare_s: float = 0.0, **filter_args):
         self.filter_args = filter_args
         sensors = robot.table("sensors")
         self.filter_args.setdefault("sigma_rel", sensors["tof_sigma_rel"])
-        super().__init__(robot)
+        super().__init__(robot, tare_s)
 
     def make_filter(self):
         return GatedKalmanFilter(**self.filter_args)
@@ -206,13 +262,13 @@ OBSERVERS: dict[str, type[Observer]] = {"cc": CurvatureObserver, "rigid": RigidO
 DEFAULT_OBSERVER = "cc"
 
 
-def make_observer(name: str, robot: Robot) -> Observer:
+def make_observer(name: str, robot: Robot, tare_s: float = 0.0) -> Observer:
     """An observer by name (``cc``, ``rigid``); ValueError naming the choices otherwise."""
     try:
         cls = OBSERVERS[name]
     except KeyError:
         raise ValueError(f"unknown observer {name!r}; choose one of {', '.join(OBSERVERS)}") from None
-    return cls(robot)
+    return cls(robot, tare_s=tare_s)
 
 
 __all__ = ["CurvatureObserver", "DEFAULT_OBSERVER", "Estimate", "OBSERVERS", "Observer", "RigidObserver", "make_observer"]
