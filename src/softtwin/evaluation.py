@@ -239,7 +239,7 @@ def synthetic_run(robot, duration_s: float = 60.0, seed: int = 0, skew=None, rea
     geo = kin.Geometry.of(robot)
     M = geo.n_modules
     rng = np.random.default_rng(seed)
-    params = SensorParams.from_table({k: v for k, v in robot.params.get("sensors", {}).items() if k in SensorParams.__dataclass_fields__})
+    params = SensorParams.from_table(robot.table("sensors"))
     tof_model, imu_model = TofModel(params), ImuModel(params)
     t_imu = imu_model.sample_times(0.0, duration_s, rng)
     t_tof = [tof_model.sample_times(0.0, duration_s, rng) for _ in range(M)]

@@ -22,41 +22,42 @@ MM = 1e-3  # metres per millimetre
 
 IMU_FRAMES = ("world", "parent")
 
-#: Optional tables of numeric model parameters, robot-wide, with their defaults. Their keys carry
-#: units; the twin (plant and sensors) and the controller's feed-forward read them. Defaults are
-#: fitted to the real PETER measurements in ``shared/data/peter`` (see docs/twin.md).
-PARAMETER_TABLES: dict[str, dict[str, float]] = {
-    "actuator": {
-        "rest_length_mm": 45.0,  # unpressurised actuator length
-        "stroke_mm": 37.0,  # S: saturation rise of a fill from rest
-        "tau_in_s": 0.93,  # fill time constant
-        "tau_out_s": 1.4,  # vent time constant
-        "creep_fraction": 0.17,  # share of a step lost to creep after a pulse
-        "tau_creep_s": 3.0,  # creep time constant
-        "first_cycle_offset_mm": 5.0,  # extra height left by the first cycle
-        "tau_first_cycle_s": 120.0,  # its fading time
-        "dead_time_s": 0.04,  # valve + pneumatic dead time
-        "burst_length_mm": 90.0,  # length where an actuator would burst
-    },
-    "sensors": {
-        "tof_rate_hz": 7.0,
-        "tof_sigma_rel": 0.0295,  # sigma = 2.95 % of the reading (measured)
-        "tof_outlier_prob": 0.01,  # share of outliers while moving (measured)
-        "imu_rate_hz": 100.0,
-        "imu_sigma_deg": 0.1,
-        "imu_bias_deg": 0.2,
-    },
-    "twin": {
-        "curvature_skew": 0.3,  # curvature varies linearly by +-30 % along each module
-        "payload_g": 0.0,  # mass at the tip
-        "sag_deg_per_g": 0.02,  # extra bend of the whole robot per gram of payload
-        "seed": 0.0,
-    },
+#: Ground-truth options of the digital twin (``[twin]`` table), with their defaults.
+TWIN_DEFAULTS: dict[str, float] = {
+    "curvature_skew": 0.3,  # curvature varies linearly by +-30 % along each module
+    "payload_g": 0.0,  # mass at the tip
+    "sag_deg_per_g": 0.02,  # extra bend of the whole robot per gram of payload
+    "seed": 0.0,
 }
+
+
+def parameter_tables() -> dict[str, dict[str, float]]:
+    """Optional tables of numeric model parameters, robot-wide, with their defaults.
+
+    ``actuator`` and ``sensors`` are the fields of :class:`softtwin.twin.plant.ActuatorParams`
+    and :class:`softtwin.twin.sensors.SensorParams` (defaults fitted to the real PETER data, see
+    docs/twin.md): one source of truth for names, defaults and validity.
+    """
+    from .twin.plant import ActuatorParams
+    from .twin.sensors import SensorParams
+
+    return {"actuator": ActuatorParams().to_table(), "sensors": SensorParams().to_table(), "twin": dict(TWIN_DEFAULTS)}
+
+
+def _check_table(name: str, values: dict[str, float]) -> None:
+    """Run the model's own validation of a parameter table (ValueError names the key)."""
+    from .twin.plant import ActuatorParams
+    from .twin.sensors import SensorParams
+
+    if name == "actuator":
+        ActuatorParams.from_table(values)
+    elif name == "sensors":
+        SensorParams.from_table(values)
+
 
 MODULE_DEFAULTS: dict[str, Any] = {"tof_offset_mm": 0.0, "imu_frame": "world"}
 MODULE_REQUIRED = ("actuators", "radius_mm", "platform_height_mm", "length_min_mm", "length_max_mm")
-TOP_KEYS = {"name", "tool_offset_mm", "modules", *PARAMETER_TABLES}
+TOP_KEYS = {"name", "tool_offset_mm", "modules", "actuator", "sensors", "twin"}
 
 
 class RobotError(ValueError):
@@ -133,7 +134,7 @@ class Robot:
 
     def table(self, name: str) -> dict[str, float]:
         """A parameter table (``actuator``, ``sensors``, ``twin``) with defaults filled in."""
-        out = dict(PARAMETER_TABLES[name])
+        out = parameter_tables()[name]
         out.update(self.params.get(name, {}))
         return out
 
@@ -236,7 +237,7 @@ def robot_from_dict(data: Mapping[str, Any], source: str = "<robot>") -> Robot:
         raise RobotError(f"{source}: modules: at most 200 modules, got {len(modules)}")
     parsed = tuple(_module_from_dict(t, source, i) for i, t in enumerate(modules))
     params: dict[str, dict[str, float]] = {}
-    for table_name, defaults in PARAMETER_TABLES.items():
+    for table_name, defaults in parameter_tables().items():
         table = data.get(table_name)
         if table is None:
             continue
@@ -246,6 +247,10 @@ def robot_from_dict(data: Mapping[str, Any], source: str = "<robot>") -> Robot:
         if bad:
             raise RobotError(f"{source}: {table_name}.{bad[0]}: unknown key (known: {', '.join(defaults)})")
         params[table_name] = {k: _number(v, f"{source}: {table_name}.{k}") for k, v in table.items()}
+        try:
+            _check_table(table_name, params[table_name])
+        except ValueError as exc:
+            raise RobotError(f"{source}: {exc}") from None
     return Robot(name.strip(), parsed, tool * MM, params, source)
 
 
@@ -286,7 +291,8 @@ def default_robot_path() -> Path:
 __all__ = [
     "MM",
     "Module",
-    "PARAMETER_TABLES",
+    "TWIN_DEFAULTS",
+    "parameter_tables",
     "Robot",
     "RobotError",
     "default_robot_path",
