@@ -5,18 +5,24 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run test setup test-python test-firmware firmware-avr test-web web clean
+.PHONY: run test setup test-python test-firmware test-web web clean
 
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[dev]'
+	$(PY) -m pip install --quiet -e '.[dev,foxglove,ros2]'
+	$(PY) -m softtwin.ros2.msgbuild
 	touch $@
 
-run: setup
-	$(VENV)/bin/softtwin observe --robot robots/peter.toml --tare-s 1.5 examples/peter-sensors.csv
+# the server on the built-in digital twin; it prints the URL to open (with its token)
+run: setup web
+	$(VENV)/bin/softtwin serve --sim --host 127.0.0.1 --port 8080
+
+# the headset app, built by vite into src/softtwin/web_dist/ (only when its sources changed)
+web:
+	$(MAKE) -C web build
 
 test: setup test-python test-firmware test-web
 
@@ -24,10 +30,10 @@ test-python: setup
 	$(VENV)/bin/pytest
 
 test-firmware:
-	@if [ -f firmware/CMakeLists.txt ]; then $(MAKE) -C firmware test avr; fi
+	$(MAKE) -C firmware test avr
 
-test-web:
-	@if [ -f web/package.json ]; then $(MAKE) -C web test; fi
+test-web: setup
+	E2E_SERVER=real $(MAKE) -C web test
 
 clean:
-	rm -rf $(VENV) build firmware/build web/node_modules web/dist
+	rm -rf $(VENV) build firmware/build firmware/build-avr firmware/build-sim web/node_modules src/softtwin/web_dist web/test-artifacts

@@ -1,4 +1,5 @@
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -6,7 +7,8 @@ from hypothesis import given, settings, strategies as st
 
 from softtwin import kinematics as kin
 from softtwin.robot import load_robot, parse_robot
-from conftest import ROBOTS
+
+ROBOTS = Path(__file__).resolve().parents[1] / "robots"
 
 PAPER_MODULE = """
 name = "paper"

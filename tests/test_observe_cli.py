@@ -1,13 +1,14 @@
-import subprocess
-import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from softtwin.cli import main
 from softtwin.sensorlog import LogError, format_sensor_csv, parse_sensor_csv, pose_header
-from conftest import ROBOTS
+
 from test_observers import noisy_log
+
+ROBOTS = Path(__file__).resolve().parents[1] / "robots"
 
 PETER = str(ROBOTS / "peter.toml")
 HEADER = "t_s,m1_tof_mm,m1_roll_deg,m1_pitch_deg,m2_tof_mm,m2_roll_deg,m2_pitch_deg"

@@ -1,9 +1,11 @@
 import math
+from pathlib import Path
 
 import pytest
 
 from softtwin.robot import MM, RobotError, load_robot, parse_robot, robot_from_dict
-from conftest import ROBOTS
+
+ROBOTS = Path(__file__).resolve().parents[1] / "robots"
 
 GOOD = """
 name = "x"

@@ -60,7 +60,6 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from .peterdata import CameraHeights, LineIssue, StepResponseLog, load_camera_heights, load_step_response
 from .twin.plant import ActuatorParams, Valve, linear_model_mm, replay
@@ -554,6 +553,8 @@ def fit_vents(logs: Sequence[PreparedLog], sigma_rel: float) -> dict:
                 out.append(zz * w - X @ coef)
             return np.concatenate(out)
 
+        from scipy.optimize import least_squares  # slow to import: only when fitting
+
         r = least_squares(fun, [1.4, 0.04], bounds=([0.1, 0.0], [20.0, 0.5]), loss="soft_l1", f_scale=2.0)
         J = r.jac
         dof = max(J.shape[0] - J.shape[1] - 2 * len(sub), 1)
@@ -609,6 +610,8 @@ def fit_fill_shapes(cams: Sequence[CameraHeights]) -> dict:
                 res.append(hh - X @ coef)
                 coefs.append(coef)
             return np.concatenate(res), coefs
+
+        from scipy.optimize import least_squares
 
         r = least_squares(lambda q: fits(q[0])[0], [0.9], bounds=([0.05], [10.0]))
         J = r.jac
@@ -724,6 +727,8 @@ def _fit_traj(
             Jr[:, li] = -1.0 / s  # d residual / d rest
             blocks.append(np.hstack([Jp, Jr]))
         return np.vstack(blocks)
+
+    from scipy.optimize import least_squares
 
     r = least_squares(residuals, q0, jac=jac, bounds=(lo, hi), loss="soft_l1", f_scale=2.0, x_scale="jac", max_nfev=200)
     res = residuals(r.x)

@@ -86,14 +86,23 @@ def _register_extras() -> list:
     import importlib
 
     out = []
-    for name in ("softtwin.calibrate",):
-        try:
-            mod = importlib.import_module(name)
-        except ImportError:
-            continue
-        if hasattr(mod, "register"):
-            out.append(mod.register)
+    for name in EXTRA_COMMAND_MODULES:
+        mod = importlib.import_module(name)
+        out.append(mod.register)
     return out
+
+
+#: modules that add a subcommand (each imports its heavy dependencies only when run)
+EXTRA_COMMAND_MODULES = (
+    "softtwin.sim",
+    "softtwin.experiment",
+    "softtwin.calibrate",
+    "softtwin.serve",
+    "softtwin.move",
+    "softtwin.replay",
+    "softtwin.ros2_cli",
+    "softtwin.mocap",
+)
 
 
 _EXTRA_COMMANDS: list = []

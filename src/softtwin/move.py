@@ -1,0 +1,334 @@
+"""``softtwin move``: one closed-loop move, on the digital twin's virtual clock.
+
+    softtwin move --sim [--robot FILE] --target-mm X,Y,Z [--platform N] [--tolerance-mm T]
+                  [--seed N] [--controller model|pid] [--json]
+
+Runs :class:`softtwin.control.ClosedLoop` (or the paper's PID, ``--controller pid``) against a
+:class:`softtwin.twin.device.VirtualDevice`: the twin's firmware emulator and simulated robot,
+spoken to through the serial protocol, with the ``cc`` observer fed by the device's telemetry,
+exactly as the server does it. The robot starts at rest and is observed for ``PREROLL_S`` (3 s)
+before the move starts; ``time_s`` counts from the start of the move.
+
+Prints ``{"reached": bool, "time_s": ..., "true_error_mm": ..., "observed_error_mm": ...,
+"pulses": n}`` with ``--json``, a readable line otherwise. ``true_error_mm`` is the distance
+from the twin's *true* platform position (its variable-curvature ground truth, which the
+observer does not know) to the target, when the move ends. Exit code 0 when reached, 1 when
+not, 2 on bad arguments.
+
+:class:`SensorFeed` (telemetry -> observer, with sensor validity) and :class:`SimSession`
+(one twin, any number of moves) are reused by the tests and ``benchmarks/bench_closed_loop.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .control import ClosedLoop, MoveStatus, PIDLoop
+from .robot import Robot
+
+__all__ = ["SensorFeed", "SimSession", "MoveResult", "parse_target_mm", "register", "run", "main"]
+
+#: The twin is observed this long before a move starts [s].
+PREROLL_S = 3.0
+#: Loop period of the simulated server [s] (the controller's update rate).
+LOOP_PERIOD_S = 0.02
+
+
+class SensorFeed:
+    """Device telemetry -> observer updates, and the validity of every sensor.
+
+    A sensor is invalid when its last frame had a non-OK status, or when it has said nothing for
+    ``stale_s`` (a TOF at 7 Hz: 3.5 periods). The estimate is marked invalid (``valid=False``)
+    while any sensor is; the observer then holds its last values, and the loop stops inflating.
+
+    Parameters
+    ----------
+    robot : Robot
+    observer : softtwin.observers.Observer, optional
+        Default ``make_observer("cc", robot)``.
+    stale_s : float [s]
+    """
+
+    def __init__(self, robot: Robot, observer=None, stale_s: float = 0.5):
+        from .observers import make_observer
+
+        self.robot = robot
+        self.observer = observer if observer is not None else make_observer("cc", robot)
+        M = robot.n_modules
+        self.M = M
+        self.stale_s = float(stale_s)
+        self.tof_ok = np.zeros(M, bool)
+        self.imu_ok = np.zeros(M, bool)
+        self.tof_last = np.full(M, -math.inf)
+        self.imu_last = np.full(M, -math.inf)
+        self._estimate = None
+
+    def on_sample(self, s) -> None:
+        """Telemetry callback: one :class:`~softtwin.link.TofSample` / ``ImuSample`` / ``StatusSample``."""
+        from .link import ImuSample, TofSample
+
+        if isinstance(s, TofSample):
+            m = s.module - 1
+            if not 0 <= m < self.M:
+                return
+            self.tof_last[m] = s.host_t_s
+            self.tof_ok[m] = bool(s.ok and s.distance_m is not None)
+            if self.tof_ok[m]:
+                tof = np.full(self.M, np.nan)
+                tof[m] = s.distance_m
+                self._estimate = self.observer.update(s.t_s, tof=tof)
+        elif isinstance(s, ImuSample):
+            m = s.module - 1
+            if not 0 <= m < self.M:
+                return
+            self.imu_last[m] = s.host_t_s
+            self.imu_ok[m] = bool(s.ok)
+            if self.imu_ok[m]:
+                r = np.full(self.M, np.nan)
+                q = np.full(self.M, np.nan)
+                r[m], q[m] = s.roll_rad, s.pitch_rad
+                self._estimate = self.observer.update(s.t_s, roll=r, pitch=q)
+
+    def estimate(self, now_s: float):
+        """The latest estimate, ``valid`` only when every sensor is OK and fresh (None before any)."""
+        est = self._estimate
+        if est is None:
+            return None
+        fresh = (now_s - self.tof_last <= self.stale_s) & (now_s - self.imu_last <= self.stale_s)
+        ok = bool(est.valid and self.tof_ok.all() and self.imu_ok.all() and fresh.all())
+        return est if ok == est.valid else replace(est, valid=ok)
+
+
+@dataclass(frozen=True)
+class MoveResult:
+    """One simulated move.
+
+    Attributes
+    ----------
+    reached : bool
+    time_s : float [s]
+        Simulated time from the start of the move to its end (reached or not).
+    true_error_m : float [m]
+        Twin's true platform position to the target, at the end.
+    observed_error_m : float [m]
+        The loop's observed error at the end.
+    pulses : int
+    status : MoveStatus
+    start_reason : str
+        Why the move was refused ("" when it started).
+    true_error_after_m : float [m]
+        True error ``settle_after_s`` after the end (creep), NaN when not measured.
+    max_length_m, min_length_m : float [m]
+        Extremes of the true actuator lengths during the move.
+    """
+
+    reached: bool
+    time_s: float
+    true_error_m: float
+    observed_error_m: float
+    pulses: int
+    status: MoveStatus | None
+    start_reason: str = ""
+    true_error_after_m: float = math.nan
+    max_length_m: float = math.nan
+    min_length_m: float = math.nan
+
+    def as_json(self) -> dict:
+        """The CLI's JSON object."""
+        r = lambda v: None if not math.isfinite(v) else round(v, 3)  # noqa: E731
+        return {
+            "reached": bool(self.reached),
+            "time_s": r(self.time_s),
+            "true_error_mm": r(self.true_error_m * 1e3),
+            "observed_error_mm": r(self.observed_error_m * 1e3),
+            "pulses": int(self.pulses),
+        }
+
+
+class SimSession:
+    """A twin (``VirtualDevice`` on a ``VirtualClock``), its observer and one loop, for moves.
+
+    Parameters
+    ----------
+    robot : Robot
+    seed : int
+    controller : {"model", "pid"}
+    loop_args : dict, optional
+        Keyword arguments of :class:`~softtwin.control.ClosedLoop` / :class:`~softtwin.control.PIDLoop`.
+    sim_args : dict, optional
+        Keyword arguments of :class:`~softtwin.twin.robot.SimulatedRobot` (``actuator_params``, ``skew``, ...).
+    device_args : dict, optional
+        Keyword arguments of :class:`~softtwin.twin.device.VirtualDevice` (``firmware_args``, ...).
+    preroll_s : float [s]
+        Observation before the first move.
+    """
+
+    def __init__(self, robot: Robot, seed: int = 0, controller: str = "model", loop_args: dict | None = None,
+                 sim_args: dict | None = None, preroll_s: float = PREROLL_S, device_args: dict | None = None):
+        from .twin.clock import VirtualClock
+        from .twin.device import VirtualDevice
+        from .twin.robot import SimulatedRobot
+
+        self.robot = robot
+        self.clock = VirtualClock()
+        sim = SimulatedRobot(robot, seed, t0_s=self.clock.now(), **(sim_args or {}))
+        self.feed = SensorFeed(robot)
+        self.device = VirtualDevice(robot, seed, self.clock, sim=sim, on_telemetry=self.feed.on_sample,
+                                    **(device_args or {}))
+        if not self.device.open():
+            raise RuntimeError(f"virtual device: no handshake ({self.device.last_error})")
+        cls = {"model": ClosedLoop, "pid": PIDLoop}[controller]
+        info = self.device.info
+        args = {"pulse_max_s": info.pulse_max_s, "fill_max_s": info.fill_max_s, "clock": self.clock}
+        args.update(loop_args or {})
+        self.loop = cls(robot, self.device, **args)
+        self.sim = self.device.sim
+        self.run_for(preroll_s)
+
+    @property
+    def now(self) -> float:
+        return self.clock.now()
+
+    def run_for(self, duration_s: float, period_s: float = LOOP_PERIOD_S) -> MoveStatus | None:
+        """Run the twin and the loop's ``update`` for ``duration_s`` [s]."""
+        end = self.now + duration_s
+        status = None
+        while self.now < end - 1e-12:
+            self.device.advance(min(period_s, end - self.now))
+            est = self.feed.estimate(self.now)
+            if est is not None:
+                status = self.loop.update(self.now, est)
+        return status
+
+    def true_error(self, target_m, platform: int | None) -> float:
+        """Distance [m] of the twin's true platform position to ``target_m``."""
+        pose = self.sim.truth(self.now)
+        k = self.robot.n_modules if platform is None else platform - 1
+        return float(np.linalg.norm(pose.platform(k) - np.asarray(target_m, float)))
+
+    def move(self, target_m, platform: int | None = None, settle_after_s: float = 0.0,
+             period_s: float = LOOP_PERIOD_S) -> MoveResult:
+        """One move: start, update every ``period_s`` until it ends; optionally keep running
+        ``settle_after_s`` to measure the drift after the end."""
+        est = self.feed.estimate(self.now)
+        res = self.loop.start(target_m, platform, self.now, est)
+        if not res.ok:
+            return MoveResult(False, 0.0, self.true_error(target_m, platform), math.nan, 0, None, res.reason)
+        t0 = self.now
+        lmax, lmin = -math.inf, math.inf
+        status = self.loop.status()
+        while status.mode == "moving":
+            self.device.advance(period_s)
+            L = self.sim.lengths()
+            moved = self.loop.model.busy_until() > t0  # the loop has commanded something
+            if moved:
+                lmax, lmin = max(lmax, float(L.max())), min(lmin, float(L.min()))
+            est = self.feed.estimate(self.now)
+            status = self.loop.update(self.now, est)
+            if self.now - t0 > self.loop.timeout_s + 5.0:  # the loop must end itself; a guard only
+                status = self.loop.stop("guard: the loop did not end")
+        true_err = self.true_error(target_m, platform)
+        after = math.nan
+        if settle_after_s > 0:
+            self.run_for(settle_after_s, period_s)
+            after = self.true_error(target_m, platform)
+        return MoveResult(status.mode == "reached", status.elapsed_s, true_err, status.error_m, status.pulses,
+                          status, status.reason, after, lmax, lmin)
+
+
+def parse_target_mm(text: str) -> np.ndarray:
+    """``"X,Y,Z"`` in mm -> (3,) [m]; ValueError with the CLI's message otherwise."""
+    parts = [p.strip() for p in str(text).split(",")]
+    try:
+        if len(parts) != 3:
+            raise ValueError
+        v = np.array([float(p) for p in parts])
+        if not np.all(np.isfinite(v)):
+            raise ValueError
+    except ValueError:
+        raise ValueError(f"--target-mm: expected X,Y,Z in mm, got '{text}'") from None
+    return v * 1e-3
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    """Add ``softtwin move`` to the CLI's subparsers (``set_defaults(func=run)``)."""
+    p = subparsers.add_parser(
+        "move",
+        help="move a platform to a position in closed loop (on the twin: --sim)",
+        description="Closed-loop move of a platform (the tip by default) to a position, on the digital "
+        "twin's virtual clock. Prints reached, simulated time, true and observed error, pulses.",
+    )
+    p.add_argument("--sim", action="store_true", help="run on the digital twin (required: no real robot here)")
+    p.add_argument("--robot", help="robot description (TOML; default robots/peter.toml)")
+    p.add_argument("--target-mm", required=True, metavar="X,Y,Z",
+                   help="target position in the world frame [mm] (write --target-mm=-5,0,100 when X is negative)")
+    p.add_argument("--platform", type=int, default=None, metavar="N",
+                   help="upper platform of module N (1..M); default the tip")
+    p.add_argument("--tolerance-mm", type=float, default=3.0, metavar="T", help="tolerance [mm] (default 3)")
+    p.add_argument("--timeout-s", type=float, default=30.0, metavar="S", help="time-out [s] (default 30)")
+    p.add_argument("--seed", type=int, default=0, help="twin seed (default 0)")
+    p.add_argument("--controller", choices=("model", "pid"), default="model",
+                   help="model (default: feed-forward + feedback) or pid (the paper's)")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args) -> int:
+    """Run ``softtwin move``; returns the exit code (0 reached, 1 not, 2 bad arguments)."""
+    from .robot import RobotError, default_robot_path, load_robot
+
+    def bad(msg: str) -> int:
+        print(f"softtwin move: error: {msg}", file=sys.stderr)
+        return 2
+
+    if not args.sim:
+        return bad("only the digital twin is supported here: add --sim (a real robot moves through `softtwin serve`)")
+    try:
+        target = parse_target_mm(args.target_mm)
+    except ValueError as e:
+        return bad(str(e))
+    if not (math.isfinite(args.tolerance_mm) and args.tolerance_mm > 0):
+        return bad(f"--tolerance-mm: must be > 0, got {args.tolerance_mm}")
+    if not (math.isfinite(args.timeout_s) and args.timeout_s > 0):
+        return bad(f"--timeout-s: must be > 0, got {args.timeout_s}")
+    try:
+        robot = load_robot(args.robot or default_robot_path())
+    except RobotError as e:
+        return bad(str(e))
+    if args.platform is not None and not 1 <= args.platform <= robot.n_modules:
+        return bad(f"--platform: expected 1..{robot.n_modules} (omit it for the tip), got {args.platform}")
+    session = SimSession(robot, args.seed, args.controller,
+                         {"tolerance_m": args.tolerance_mm * 1e-3, "timeout_s": args.timeout_s})
+    result = session.move(target, args.platform)
+    if args.json:
+        print(json.dumps(result.as_json()))
+    else:
+        d = result.as_json()
+        where = "tip" if args.platform is None else f"platform {args.platform}"
+        if result.status is None:
+            print(f"not started: {result.start_reason}")
+        else:
+            verdict = "reached" if result.reached else f"NOT reached ({result.status.mode}: {result.status.reason})"
+            print(f"{where} {verdict} in {d['time_s']:.2f} s simulated, {d['pulses']} pulses; "
+                  f"true error {d['true_error_mm']:.2f} mm, observed {d['observed_error_mm'] if d['observed_error_mm'] is not None else float('nan'):.2f} mm")
+    return 0 if result.reached else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Standalone entry point (``python -m softtwin.move``) until the lead wires ``register``."""
+    ap = argparse.ArgumentParser(prog="softtwin")
+    sub = ap.add_subparsers(dest="command", required=True)
+    register(sub)
+    args = ap.parse_args(["move", *(sys.argv[1:] if argv is None else argv)])
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,508 @@
+"""Session recordings in MCAP: sensor frames, estimates, commands, events, and a 3D scene.
+
+Every ``softtwin serve`` session is recorded to one ``.mcap`` file (JSON messages, each channel
+with a JSON Schema) that Foxglove opens directly:
+
+================  ==========================  ===================================================
+topic             schema                      content
+================  ==========================  ===================================================
+/robot            softtwin.Robot              the description in force (``_mm`` keys) + revision
+/sensors/tof      softtwin.TofSample          every TOF frame (SI; firmware + host times)
+/sensors/imu      softtwin.ImuSample          every IMU frame
+/sensors/status   softtwin.StatusSample       every STA frame (faults, valves, fills)
+/observer/input   softtwin.ObserverInput      each observer update: the exact rows it was fed
+/estimate         softtwin.Estimate           each estimate: platforms, normals, tip, lengths
+/truth            softtwin.Truth              the twin's ground truth (``--sim`` sessions only)
+/commands         softtwin.Command            client messages acted on, commands to the robot
+/events           softtwin.Event              the API's events, and the server's own
+/tf               foxglove.FrameTransform     world -> platform_i and world -> tip
+/tip_pose         foxglove.PoseInFrame        the observed tip in the world frame
+/scene            foxglove.SceneUpdate        platforms (discs), actuators (lines), target
+================  ==========================  ===================================================
+
+``/scene`` and ``/tip_pose`` have the names and schemas of the live Foxglove view
+(:mod:`softtwin.foxglove_live`), so ``docs/foxglove-layout.json``'s 3D panel shows a recording too.
+Lengths in recordings are in metres (SI, as Foxglove expects); keys carry ``_m``/``_rad``/``_s``.
+Log times are nanoseconds on a monotonic clock anchored once to the wall clock when the
+recording starts (wall-clock jumps during a session never reorder it).
+
+Writing happens on a background thread behind a bounded queue: :meth:`Recorder.write` never
+blocks the server's event loop; when the disk cannot keep up, messages are dropped and counted
+(:attr:`Recorder.dropped`).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import queue
+import threading
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+__all__ = [
+    "Recorder",
+    "SCHEMAS",
+    "TOPICS",
+    "foxglove_time",
+    "quaternion_from_matrix",
+    "read_recording",
+    "recording_path",
+    "scene_update",
+]
+
+log = logging.getLogger(__name__)
+
+# --- JSON Schemas ---------------------------------------------------------------------------
+
+_NUM = {"type": "number"}
+_NUM_OR_NULL = {"type": ["number", "null"]}
+_VEC3_M = {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3}
+_TIME = {
+    "type": "object", "title": "time",
+    "properties": {"sec": {"type": "integer", "minimum": 0},
+                   "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
+}
+_DURATION = {
+    "type": "object", "title": "duration",
+    "properties": {"sec": {"type": "integer"},
+                   "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
+}
+_FVEC3 = {"title": "foxglove.Vector3", "type": "object",
+          "properties": {"x": _NUM, "y": _NUM, "z": _NUM}}
+_FPOINT3 = {"title": "foxglove.Point3", "type": "object",
+            "properties": {"x": _NUM, "y": _NUM, "z": _NUM}}
+_FQUAT = {"title": "foxglove.Quaternion", "type": "object",
+          "properties": {"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM}}
+_FPOSE = {"title": "foxglove.Pose", "type": "object",
+          "properties": {"position": _FVEC3, "orientation": _FQUAT}}
+_FCOLOR = {"title": "foxglove.Color", "type": "object",
+           "properties": {"r": _NUM, "g": _NUM, "b": _NUM, "a": _NUM}}
+
+#: Foxglove's schemas (the subset of fields softtwin writes, same names and layout).
+FOXGLOVE_SCHEMAS: dict[str, dict] = {
+    "foxglove.FrameTransform": {
+        "title": "foxglove.FrameTransform",
+        "description": "A transform between two reference frames in 3D space",
+        "type": "object",
+        "properties": {
+            "timestamp": _TIME,
+            "parent_frame_id": {"type": "string"},
+            "child_frame_id": {"type": "string"},
+            "translation": _FVEC3,
+            "rotation": _FQUAT,
+        },
+    },
+    "foxglove.PoseInFrame": {
+        "title": "foxglove.PoseInFrame",
+        "description": "A timestamped pose for an object or reference frame in 3D space",
+        "type": "object",
+        "properties": {"timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _FPOSE},
+    },
+    "foxglove.SceneUpdate": {
+        "title": "foxglove.SceneUpdate",
+        "description": "An update to the entities displayed in a 3D scene",
+        "type": "object",
+        "properties": {
+            "deletions": {"type": "array", "items": {
+                "title": "foxglove.SceneEntityDeletion", "type": "object",
+                "properties": {"timestamp": _TIME, "type": {"type": "integer"},
+                               "id": {"type": "string"}}}},
+            "entities": {"type": "array", "items": {
+                "title": "foxglove.SceneEntity", "type": "object",
+                "properties": {
+                    "timestamp": _TIME,
+                    "frame_id": {"type": "string"},
+                    "id": {"type": "string"},
+                    "lifetime": _DURATION,
+                    "frame_locked": {"type": "boolean"},
+                    "metadata": {"type": "array", "items": {
+                        "title": "foxglove.KeyValuePair", "type": "object",
+                        "properties": {"key": {"type": "string"}, "value": {"type": "string"}}}},
+                    "cylinders": {"type": "array", "items": {
+                        "title": "foxglove.CylinderPrimitive", "type": "object",
+                        "properties": {"pose": _FPOSE, "size": _FVEC3, "bottom_scale": _NUM,
+                                       "top_scale": _NUM, "color": _FCOLOR}}},
+                    "spheres": {"type": "array", "items": {
+                        "title": "foxglove.SpherePrimitive", "type": "object",
+                        "properties": {"pose": _FPOSE, "size": _FVEC3, "color": _FCOLOR}}},
+                    "lines": {"type": "array", "items": {
+                        "title": "foxglove.LinePrimitive", "type": "object",
+                        "properties": {
+                            "type": {"type": "integer", "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST"},
+                            "pose": _FPOSE, "thickness": _NUM,
+                            "scale_invariant": {"type": "boolean"},
+                            "points": {"type": "array", "items": _FPOINT3},
+                            "color": _FCOLOR,
+                            "colors": {"type": "array", "items": _FCOLOR},
+                            "indices": {"type": "array", "items": {"type": "integer", "minimum": 0}},
+                        }}},
+                }}},
+        },
+    },
+}
+
+
+def _obj(title: str, description: str, props: dict, required: tuple = ()) -> dict:
+    out = {"title": title, "description": description, "type": "object", "properties": props}
+    if required:
+        out["required"] = list(required)
+    return out
+
+
+_T = {"t_s": {**_NUM, "description": "observer time [s] (firmware sample time, continued across reconnections)"},
+      "host_t_s": {**_NUM, "description": "server monotonic arrival time [s] since the server started"}}
+
+SOFTTWIN_SCHEMAS: dict[str, dict] = {
+    "softtwin.Robot": _obj("softtwin.Robot", "The robot description in force (TOML keys, _mm)", {
+        "revision": {"type": "integer"}, "robot": {"type": "object"},
+        "source": {"type": "string"}}, ("revision", "robot")),
+    "softtwin.TofSample": _obj("softtwin.TofSample", "One TOF frame", {
+        "module": {"type": "integer"}, "distance_m": _NUM_OR_NULL, "status": {"type": "integer"},
+        "fw_t_s": {**_NUM, "description": "firmware sample time [s] (unwrapped)"}, **_T,
+        "seq": {"type": ["integer", "null"]}}, ("module", "distance_m", "status", "t_s")),
+    "softtwin.ImuSample": _obj("softtwin.ImuSample", "One IMU frame (n = Rx(roll) Ry(pitch) e_z)", {
+        "module": {"type": "integer"}, "roll_rad": _NUM, "pitch_rad": _NUM,
+        "calib": {"type": "integer"}, "status": {"type": "integer"},
+        "fw_t_s": _NUM, **_T, "seq": {"type": ["integer", "null"]}},
+        ("module", "roll_rad", "pitch_rad", "status", "t_s")),
+    "softtwin.StatusSample": _obj("softtwin.StatusSample", "One STA frame", {
+        "faults": {"type": "integer"}, "fault_names": {"type": "array", "items": {"type": "string"}},
+        "valves": {"type": "string"}, "fills_s": {"type": "array", "items": _NUM},
+        "rx_bad": {"type": "integer"}, "fw_t_s": _NUM, **_T, "seq": {"type": ["integer", "null"]}},
+        ("faults", "valves", "t_s")),
+    "softtwin.ObserverInput": _obj("softtwin.ObserverInput",
+        "One observer update: t [s], TOF readings [m], roll/pitch [rad]; null = no new reading", {
+            "t_s": _NUM, "tof_m": {"type": "array", "items": _NUM_OR_NULL},
+            "roll_rad": {"type": "array", "items": _NUM_OR_NULL},
+            "pitch_rad": {"type": "array", "items": _NUM_OR_NULL},
+            "epoch": {"type": "integer", "description": "incremented when the observer is reset"}},
+        ("t_s", "tof_m", "roll_rad", "pitch_rad")),
+    "softtwin.Estimate": _obj("softtwin.Estimate", "One observation of the robot (SI)", {
+        "t_s": _NUM, "observer": {"type": "string"}, "valid": {"type": "boolean"},
+        "tip_m": {"oneOf": [_VEC3_M, {"type": "null"}]},
+        "upper_m": {"type": "array", "items": _VEC3_M},
+        "normals": {"type": "array", "items": _VEC3_M},
+        "height_m": {"type": "array", "items": _NUM_OR_NULL},
+        "lengths_m": {"type": "array", "items": _NUM_OR_NULL},
+        "epoch": {"type": "integer"}}, ("t_s", "valid", "tip_m")),
+    "softtwin.Truth": _obj("softtwin.Truth", "The digital twin's true pose (SI), on the observer's time axis", {
+        "t_s": _NUM, "tip_m": _VEC3_M, "upper_m": {"type": "array", "items": _VEC3_M},
+        "lengths_m": {"type": "array", "items": _NUM}}, ("t_s", "tip_m")),
+    "softtwin.Command": _obj("softtwin.Command", "A client message acted on, or a command sent to the robot", {
+        "source": {"enum": ["client", "server"]}, "session": {"type": ["string", "null"]},
+        "type": {"type": "string"}, "message": {"type": "object"},
+        "ok": {"type": "boolean"}, "reason": {"type": "string"}, "t_s": _NUM}, ("source", "type")),
+    "softtwin.Event": _obj("softtwin.Event", "An event of the session", {
+        "kind": {"type": "string"}, "message": {"type": "string"}, "data": {"type": "object"},
+        "t_s": _NUM}, ("kind", "message")),
+}
+
+SCHEMAS: dict[str, dict] = {**FOXGLOVE_SCHEMAS, **SOFTTWIN_SCHEMAS}
+
+#: topic -> schema name
+TOPICS: dict[str, str] = {
+    "/robot": "softtwin.Robot",
+    "/sensors/tof": "softtwin.TofSample",
+    "/sensors/imu": "softtwin.ImuSample",
+    "/sensors/status": "softtwin.StatusSample",
+    "/observer/input": "softtwin.ObserverInput",
+    "/estimate": "softtwin.Estimate",
+    "/truth": "softtwin.Truth",
+    "/commands": "softtwin.Command",
+    "/events": "softtwin.Event",
+    "/tf": "foxglove.FrameTransform",
+    "/tip_pose": "foxglove.PoseInFrame",
+    "/scene": "foxglove.SceneUpdate",
+}
+
+
+# --- helpers -----------------------------------------------------------------------------------
+
+def foxglove_time(t_ns: int) -> dict[str, int]:
+    """``{"sec", "nsec"}`` of a time in integer nanoseconds."""
+    sec, nsec = divmod(int(t_ns), 1_000_000_000)
+    return {"sec": max(0, sec), "nsec": nsec}
+
+
+def quaternion_from_matrix(R) -> dict[str, float]:
+    """Unit quaternion ``{"x", "y", "z", "w"}`` of a rotation matrix (3, 3) (Shepperd's method)."""
+    R = np.asarray(R, dtype=float)
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        w, x, y, z = 0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        w, x, y, z = (R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        w, x, y, z = (R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        w, x, y, z = (R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s
+    n = math.sqrt(w * w + x * x + y * y + z * z) or 1.0
+    return {"x": x / n, "y": y / n, "z": z / n, "w": w / n}
+
+
+def _v(p) -> dict[str, float]:
+    return {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
+
+
+def scene_update(geo, pose, t_ns: int, target_m=None) -> dict[str, Any]:
+    """A ``foxglove.SceneUpdate`` drawing the robot: platforms as discs, actuators as lines.
+
+    Parameters
+    ----------
+    geo : softtwin.kinematics.Geometry
+    pose : softtwin.kinematics.Pose
+        Unbatched, finite.
+    t_ns : int
+        Timestamp [ns].
+    target_m : array_like (3,), optional
+        Drawn as a small sphere.
+    """
+    ts = foxglove_time(t_ns)
+    cylinders, points = [], []
+    for i in range(geo.n_modules):
+        r = float(geo.radius[i])
+        for p, R in ((pose.p_lower[i], pose.R_lower[i]), (pose.p_upper[i], pose.R_upper[i])):
+            cylinders.append({
+                "pose": {"position": _v(p), "orientation": quaternion_from_matrix(R)},
+                "size": {"x": 2.2 * r, "y": 2.2 * r, "z": 0.002},
+                "bottom_scale": 1.0, "top_scale": 1.0,
+                "color": {"r": 0.55, "g": 0.6, "b": 0.7, "a": 0.9},
+            })
+        anchors = geo.anchors(i)
+        lo = pose.p_lower[i] + anchors @ pose.R_lower[i].T
+        hi = pose.p_upper[i] + anchors @ pose.R_upper[i].T
+        for a, b in zip(lo, hi):
+            points.extend((_v(a), _v(b)))
+    identity = {"position": _v((0, 0, 0)), "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+    entity: dict[str, Any] = {
+        "timestamp": ts, "frame_id": "world", "id": "robot",
+        "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False,
+        "cylinders": cylinders,
+        "lines": [{"type": 2, "pose": identity, "thickness": 0.004, "scale_invariant": False,
+                   "points": points, "color": {"r": 0.95, "g": 0.55, "b": 0.15, "a": 1.0}}],
+        "spheres": [],
+    }
+    if target_m is not None:
+        entity["spheres"].append({
+            "pose": {"position": _v(target_m), "orientation": identity["orientation"]},
+            "size": {"x": 0.006, "y": 0.006, "z": 0.006},
+            "color": {"r": 0.1, "g": 0.8, "b": 0.3, "a": 0.9}})
+    return {"deletions": [], "entities": [entity]}
+
+
+def recording_path(directory: str | Path, prefix: str = "softtwin") -> Path:
+    """A new file name in ``directory``: ``softtwin-YYYYmmdd-HHMMSS[-N].mcap``."""
+    directory = Path(directory)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    path = directory / f"{prefix}-{stamp}.mcap"
+    n = 1
+    while path.exists():
+        path = directory / f"{prefix}-{stamp}-{n}.mcap"
+        n += 1
+    return path
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _finite(o):
+    """Replace non-finite floats by None (JSON has no NaN)."""
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _finite(o.tolist())
+    if isinstance(o, np.generic):
+        return _finite(o.item())
+    return o
+
+
+class Recorder:
+    """Record a session to one MCAP file from any thread, without blocking.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.mcap`` file to create (its folder is created).
+    metadata : dict of str, optional
+        Written as the MCAP metadata record ``softtwin``.
+    queue_size : int
+        Messages waiting for the writer thread; beyond it new ones are dropped and counted.
+    flush_period_s : float [s]
+        The open chunk is written out at least this often (a crash loses at most that much).
+
+    Examples
+    --------
+    >>> rec = Recorder("/tmp/x.mcap")                       # doctest: +SKIP
+    >>> rec.write("/events", {"kind": "note", "message": "hello"})
+    >>> rec.close()
+    """
+
+    def __init__(self, path: str | Path, metadata: dict[str, str] | None = None,
+                 queue_size: int = 20000, flush_period_s: float = 2.0) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "wb")
+        self._writer = Writer(self._file, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="softtwin")
+        if metadata:
+            self._writer.add_metadata("softtwin", {str(k): str(v) for k, v in metadata.items()})
+        self._schema_ids: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._seq: dict[str, int] = {}
+        self._q: queue.Queue = queue.Queue(maxsize=queue_size)
+        self.dropped = 0
+        self.written = 0
+        self.flush_period_s = flush_period_s
+        self._wall0_ns = time.time_ns()
+        self._mono0_ns = time.monotonic_ns()
+        self._closed = False
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._thread.start()
+
+    def now_ns(self) -> int:
+        """Log time [ns] of now: wall clock at the start + monotonic time since."""
+        return self._wall0_ns + (time.monotonic_ns() - self._mono0_ns)
+
+    def mono_to_ns(self, t_mono_s: float) -> int:
+        """Log time [ns] of a ``time.monotonic()`` instant [s]."""
+        return self._wall0_ns + int(round(t_mono_s * 1e9)) - self._mono0_ns
+
+    def write(self, topic: str, obj: dict[str, Any], t_ns: int | None = None) -> bool:
+        """Queue one message (``obj`` must not be modified afterwards); False if dropped.
+
+        Parameters
+        ----------
+        topic : str
+            One of :data:`TOPICS`.
+        obj : dict
+            The message (numpy values and non-finite floats are converted: NaN -> null).
+        t_ns : int, optional
+            Log time [ns] (default: now, see :meth:`now_ns`).
+        """
+        if self._closed:
+            return False
+        if topic not in TOPICS:
+            raise ValueError(f"Recorder.write: unknown topic {topic!r} (known: {', '.join(TOPICS)})")
+        try:
+            self._q.put_nowait((topic, obj, self.now_ns() if t_ns is None else int(t_ns)))
+            return True
+        except queue.Full:
+            self.dropped += 1
+            return False
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Write what is queued, finish the file (summary, index). Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        self._q.put(None)
+        self._thread.join(timeout_s)
+        if self.dropped:
+            log.warning("recording %s: %d messages dropped (disk too slow)", self.path, self.dropped)
+
+    # --- writer thread ---------------------------------------------------------------------
+    def _channel(self, topic: str) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            name = TOPICS[topic]
+            sid = self._schema_ids.get(name)
+            if sid is None:
+                sid = self._writer.register_schema(
+                    name=name, encoding="jsonschema", data=json.dumps(SCHEMAS[name]).encode())
+                self._schema_ids[name] = sid
+            cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            self._channels[topic] = cid
+            self._seq[topic] = 0
+        return cid
+
+    def _run(self) -> None:
+        next_flush = time.monotonic() + self.flush_period_s
+        try:
+            while True:
+                try:
+                    item = self._q.get(timeout=max(0.01, next_flush - time.monotonic()))
+                except queue.Empty:
+                    item = False
+                if item is None:
+                    break
+                if item:
+                    topic, obj, t_ns = item
+                    try:
+                        data = json.dumps(_finite(obj), separators=(",", ":"),
+                                          default=_json_default, allow_nan=False).encode()
+                    except (TypeError, ValueError) as exc:
+                        log.error("recording: cannot encode a %s message: %s", topic, exc)
+                        continue
+                    cid = self._channel(topic)
+                    self._seq[topic] += 1
+                    self._writer.add_message(cid, log_time=t_ns, publish_time=t_ns, data=data,
+                                             sequence=self._seq[topic])
+                    self.written += 1
+                if time.monotonic() >= next_flush:
+                    self._writer.flush()
+                    next_flush = time.monotonic() + self.flush_period_s
+        except Exception:  # a broken disk must not take the server down
+            log.exception("recording %s failed", self.path)
+        finally:
+            try:
+                self._writer.finish()
+            except Exception:
+                log.exception("recording %s: cannot finish the file", self.path)
+            self._file.close()
+
+
+def read_recording(path: str | Path, topics=None) -> Iterator[tuple[str, int, dict]]:
+    """Messages of a recording, in log-time order: ``(topic, log_time_ns, message dict)``.
+
+    A file whose writer did not finish (the server was killed) is read up to its last
+    complete chunk.
+
+    Parameters
+    ----------
+    path : str or Path
+    topics : iterable of str, optional
+        Only these topics.
+    """
+    from mcap.reader import NonSeekingReader, make_reader
+
+    topics = list(topics) if topics is not None else None
+    with open(path, "rb") as f:
+        try:
+            reader = make_reader(f)
+            out = [(ch.topic, msg.log_time, msg.data)
+                   for _, ch, msg in reader.iter_messages(topics=topics)
+                   if ch.message_encoding == "json"]
+        except Exception:  # no summary/footer: scan the file from the start
+            f.seek(0)
+            out = []
+            try:
+                for _, ch, msg in NonSeekingReader(f).iter_messages(topics=topics, log_time_order=False):
+                    if ch.message_encoding == "json":
+                        out.append((ch.topic, msg.log_time, msg.data))
+            except Exception:
+                pass  # truncated at the end
+            out.sort(key=lambda r: r[1])
+    for topic, t, data in out:
+        yield topic, t, json.loads(data)

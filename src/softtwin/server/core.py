@@ -1,0 +1,1497 @@
+"""The server's core: robot, link, observer, closed loop, safety rules, clients, state stream.
+
+:class:`RobotService` owns everything the WebSocket layer (:mod:`softtwin.server.app`) talks
+about. It runs on one asyncio event loop and never blocks it:
+
+- **telemetry** arrives from the link's reader thread (``on_telemetry``), is handed to the loop
+  with one ``call_soon_threadsafe`` per burst, fed to the observer (one update per burst, at
+  the newest sample time), recorded, and a ``state`` goes out right away when one is due (a
+  credit of ``state_rate_hz``: at 50 Hz telemetry and 30 Hz states, 3 of 5 telemetry cycles
+  push a state, each as soon as its frames are in). Without telemetry a timer keeps the state
+  rate.
+- **control**: while a move runs, each new estimate is given to the closed loop
+  (:class:`softtwin.control.ClosedLoop`) on the *control thread* (its device calls wait for
+  ACKs); estimates that arrive while it works are coalesced (the newest wins).
+- **safety**: stop / e-stop / reset go to the *safety thread* at once (never queued behind the
+  control thread); the heartbeat timer, the lease, the link state, the sensor validity and the
+  loop watchdog (:class:`softtwin.server.safety.LoopWatchdog`) stop a move by themselves. No
+  move is ever resumed by itself, and a restarted server comes up idle.
+
+Every time-out uses ``time.monotonic()``; a client's clock is never used. SI inside; ``_mm``,
+``_deg`` and ``_ms`` only in the messages.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import dataclasses
+import hmac
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from .. import __version__
+from .. import kinematics as kin
+from ..link import CLOSED, CONNECTING, READY, ImuSample, StatusSample, TofSample
+from ..observers import DEFAULT_OBSERVER, OBSERVERS, make_observer
+from ..protocol import Fault
+from ..robot import Robot, RobotError, robot_from_dict
+from .safety import GuardedDevice, LoopWatchdog
+from .session import Client, Lease, new_session_id, text_frame
+from .validate import OPERATOR_TYPES, MessageError, parse_json, validate_client_message
+
+__all__ = ["ServerConfig", "RobotService", "LatencyLog", "PROTOCOL"]
+
+log = logging.getLogger("softtwin.server")
+
+PROTOCOL = 1
+MM = 1e-3
+_FAULT_NAMES = [(f, f.name) for f in Fault]
+
+
+@dataclass
+class ServerConfig:
+    """Settings of a :class:`RobotService` (times in s, rates in Hz, sizes in bytes).
+
+    Attributes
+    ----------
+    token : str
+        Clients must send it in ``hello`` (compared in constant time).
+    state_rate_hz : float
+        State messages per second (20..100, default 30).
+    heartbeat_timeout_s : float
+        Operator silence that stops a move (0.5).
+    lease_timeout_s : float
+        Holder silence after which another client may take the lease (5).
+    max_message_bytes : int
+        Larger client messages close the connection (1009).
+    max_messages_per_s : float
+        Per client; beyond it ``rate_limited``; a flood closes the connection (1008).
+    send_queue_max : int
+        Non-state messages waiting for one client; beyond it the client is dropped.
+    send_timeout_s : float
+        A client whose socket takes nothing for this long is dropped.
+    socket_sndbuf_bytes : int
+        Kernel send buffer of each client socket (bounded, so that a client that stops reading
+        is noticed within seconds rather than after megabytes; 0: the system's autotuning).
+    hello_timeout_s : float
+        Time to send ``hello`` after connecting.
+    tolerance_mm : float
+        Default move tolerance [mm].
+    move_timeout_s : float
+    stall_s : float
+        Event-loop stall that closes the valves (0.3).
+    observer : str
+    workspace_samples : int
+        Reachable positions per platform in the ``robot`` message (0: none).
+    allowed_origins : tuple of str
+        Extra browser origins allowed besides the server's own (development servers).
+    """
+
+    token: str
+    state_rate_hz: float = 30.0
+    heartbeat_timeout_s: float = 0.5
+    lease_timeout_s: float = 5.0
+    max_message_bytes: int = 65536
+    max_messages_per_s: float = 100.0
+    send_queue_max: int = 256
+    send_timeout_s: float = 2.0
+    socket_sndbuf_bytes: int = 256 * 1024
+    hello_timeout_s: float = 10.0
+    tolerance_mm: float = 3.0
+    move_timeout_s: float = 60.0
+    stall_s: float = 0.3
+    observer: str = DEFAULT_OBSERVER
+    workspace_samples: int = 64
+    allowed_origins: tuple = ()
+
+    def __post_init__(self) -> None:
+        if not 20.0 <= self.state_rate_hz <= 100.0:
+            raise ValueError(f"state_rate_hz {self.state_rate_hz} must be within 20..100 Hz")
+        if self.observer not in OBSERVERS:
+            raise ValueError(f"observer {self.observer!r} is not one of {', '.join(OBSERVERS)}")
+        if not self.token:
+            raise ValueError("token must not be empty")
+
+
+class LatencyLog:
+    """Latency samples of the state path, on ``time.monotonic``.
+
+    For every state pushed by telemetry, ``add_probe`` opens a sample with two times: the
+    arrival of the frame that completed it (the link's reader thread got its bytes:
+    ``host_t_s``) and of the oldest frame it carries that no earlier state carried. Each
+    client's sender reports when its copy has been written to the socket; the sample is closed
+    when the last client's copy is out. So ``latency`` = newest frame read -> state sent to
+    every client, ``age`` = oldest new frame read -> the same instant (it includes the time the
+    rest of the telemetry cycle took on the wire). Bounded: the newest ``maxlen`` samples.
+    """
+
+    def __init__(self, maxlen: int = 100000) -> None:
+        import collections
+
+        self.latency: collections.deque = collections.deque(maxlen=maxlen)
+        self.age: collections.deque = collections.deque(maxlen=maxlen)
+        self.cpu: collections.deque = collections.deque(maxlen=maxlen)
+        self._open: dict[float, list] = {}
+        self.cpu0 = 0.0  # event-loop thread CPU time when the current telemetry burst came in
+
+    def clear(self) -> None:
+        self.latency.clear()
+        self.age.clear()
+        self.cpu.clear()
+
+    def add_probe(self, probe_t: float, oldest_t: float, n_clients: int) -> None:
+        if n_clients > 0:
+            self._open[probe_t] = [n_clients, 0.0, oldest_t, self.cpu0]
+            if len(self._open) > 1000:  # clients that never send: forget the oldest
+                for k in list(self._open)[:500]:
+                    del self._open[k]
+
+    def sent(self, probe_t: float, sent_t: float) -> None:
+        entry = self._open.get(probe_t)
+        if entry is None:
+            return
+        entry[0] -= 1
+        entry[1] = max(entry[1], sent_t)
+        if entry[0] <= 0:
+            del self._open[probe_t]
+            self.latency.append(entry[1] - probe_t)
+            self.age.append(entry[1] - entry[2])
+            self.cpu.append(time.thread_time() - entry[3])
+
+    @staticmethod
+    def _pct(values, qs) -> dict:
+        a = np.asarray(values, float) * 1e3
+        if a.size == 0:
+            return {f"p{q}": math.nan for q in qs} | {"n": 0, "max": math.nan}
+        return {f"p{q}": float(np.percentile(a, q)) for q in qs} | {"n": int(a.size), "max": float(a.max())}
+
+    def percentiles_ms(self, qs=(50, 99)) -> dict[str, dict]:
+        """``{"latency": {"p50", "p99", "max", "n"}, "age": {...}, "cpu": {...}}`` in ms.
+
+        ``cpu``: CPU time of the event-loop thread from the burst's arrival to the last send
+        (observer, state, JSON, every client's send): the part that does not depend on how
+        busy the machine is.
+        """
+        return {"latency": self._pct(self.latency, qs), "age": self._pct(self.age, qs),
+                "cpu": self._pct(self.cpu, qs)}
+
+
+def _r(values, digits: int = 3) -> list:
+    """Rounded Python floats (None for NaN) of an array in mm (or any unit)."""
+    return [round(v, digits) if math.isfinite(v) else None for v in np.asarray(values, float).tolist()]
+
+
+def _fault_names(flags: int) -> list[str]:
+    return [name for f, name in _FAULT_NAMES if flags & f]
+
+
+@dataclass
+class _Target:
+    platform: int | None  # 1..M or None (tip)
+    position: np.ndarray  # (3,) [m]
+    rev: int
+    preview: dict | None = None  # the state's target object (mm)
+
+
+@dataclass
+class _Move:
+    gen: int
+    target: np.ndarray
+    platform: int | None
+    tolerance_m: float
+    started_t: float
+    session: str
+    last_status: Any = None
+
+
+@dataclass
+class _Sensors:
+    """Latest sensor readings per module, as the state shows them."""
+
+    n: int
+    tof_m: list = field(default_factory=list)
+    tof_ok: list = field(default_factory=list)
+    tof_t: list = field(default_factory=list)
+    roll: list = field(default_factory=list)
+    pitch: list = field(default_factory=list)
+    imu_ok: list = field(default_factory=list)
+    imu_t: list = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        n = self.n
+        self.tof_m = [None] * n
+        self.tof_ok = [False] * n
+        self.tof_t = [-math.inf] * n
+        self.roll = [None] * n
+        self.pitch = [None] * n
+        self.imu_ok = [False] * n
+        self.imu_t = [-math.inf] * n
+
+
+class RobotService:
+    """The robot, its safety rules and its clients, on one event loop.
+
+    Parameters
+    ----------
+    robot : softtwin.robot.Robot
+    link : SerialLink or LegacyLink (or a device with the same API)
+        Created with ``on_telemetry=service.on_telemetry, on_state=service.on_link_state``
+        (or attached later with :meth:`attach_link`); opened by :meth:`start`.
+    config : ServerConfig
+    recorder : softtwin.recording.Recorder, optional
+    truth : callable () -> softtwin.kinematics.Pose, optional
+        The twin's ground truth now (``--sim``): recorded under ``/truth``.
+    controller_factory : callable (robot, device, info) -> ClosedLoop, optional
+        Default :class:`softtwin.control.ClosedLoop` with the firmware's limits.
+    """
+
+    def __init__(self, robot: Robot, link: Any = None, config: ServerConfig | None = None, *,
+                 recorder: Any = None, truth: Callable[[], Any] | None = None,
+                 controller_factory: Callable | None = None) -> None:
+        if config is None:
+            import secrets
+
+            config = ServerConfig(token=secrets.token_urlsafe(24))
+        self.config = config
+        self.recorder = recorder
+        self.truth = truth
+        self.controller_factory = controller_factory or _default_controller
+        self.t0 = time.monotonic()
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.latency = LatencyLog()
+        # robot & models
+        self.robot = robot
+        self.revision = 0
+        self.geo = kin.Geometry.of(robot)
+        self.observer_name = self.config.observer
+        self.observer = make_observer(self.observer_name, robot)
+        self._workspace = self._compute_workspace()
+        # link
+        self.link = None
+        self.guard: GuardedDevice | None = None
+        self.link_state = CONNECTING
+        self._ever_ready = False
+        self.controller = None
+        self.robot_mismatch: str | None = None
+        if link is not None:
+            self.attach_link(link)
+        # telemetry inbox (link threads -> loop)
+        import collections
+
+        self._inbox: collections.deque = collections.deque(maxlen=20000)  # bounded: a stalled loop
+        self._wake_pending = False
+        self._wake_module = robot.n_modules
+        self._t_offset: float | None = None
+        self._obs_last_t = -math.inf
+        self._epoch = 0
+        self.sensors = _Sensors(robot.n_modules)
+        self.valves = "-" * robot.n_actuators
+        self.fw_faults = 0
+        self.fills_s: tuple | None = None
+        self.estimate = None
+        self.valid = False
+        self._was_valid = False
+        self._last_telemetry_t = -math.inf
+        self._reset_ack_t = -math.inf
+        # modes
+        self.mode = "idle"
+        self.estop_latched = False
+        self._aborted_by_link = False
+        self.move: _Move | None = None
+        self._move_gen = 0
+        self._control_busy = False
+        self._control_pending = False
+        self.target: _Target | None = None
+        self._target_rev = 0
+        self._ik_busy = False
+        # clients
+        self.clients: dict[str, Client] = {}
+        self.lease = Lease(timeout_s=self.config.lease_timeout_s)
+        self.seq = 0
+        self._last_state_t = -math.inf
+        self._state_credit = 1.0
+        self._credit_t = time.monotonic()
+        self._force_push = False
+        self._oldest_unsent = math.inf
+        self._pend_tof = self._pend_roll = self._pend_pitch = None
+        self._pend_t = -math.inf
+        self._pend_since: float | None = None
+        # threads
+        self._control_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="control")
+        self._safety_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="safety")
+        self._compute_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="compute")
+        self.watchdog = LoopWatchdog(self._on_stall, self.config.stall_s)
+        self._stall_flag: float | None = None
+        self._tasks: list[asyncio.Task] = []
+        self._hb_timer: asyncio.TimerHandle | None = None
+        self._cmd_lock: asyncio.Lock | None = None
+        self._closing = False
+        #: callables ``(service, estimate)`` run on the loop after each telemetry burst's state
+        #: went out (live views: ``--foxglove``); keep them short, exceptions are logged
+        self.estimate_listeners: list[Callable[[Any, Any], None]] = []
+
+    # ================================================================== lifecycle
+    def attach_link(self, link: Any) -> None:
+        """Use ``link`` (its callbacks must point at :meth:`on_telemetry` / :meth:`on_link_state`)."""
+        self.link = link
+        self.guard = GuardedDevice(link, on_command=self._on_command)
+        self.controller = self.controller_factory(self.robot, self.guard, getattr(link, "info", None))
+
+    def now_s(self) -> float:
+        """Server time [s]: monotonic, since the server started."""
+        return time.monotonic() - self.t0
+
+    async def start(self) -> None:
+        """Start the loop tasks, the watchdog and the link (non-blocking)."""
+        self.loop = asyncio.get_running_loop()
+        self._cmd_lock = asyncio.Lock()
+        self.watchdog.start()
+        self._tasks.append(asyncio.create_task(self._ticker(), name="ticker"))
+        self._tasks.append(asyncio.create_task(self._state_timer(), name="state-timer"))
+        self._record("/robot", {"revision": self.revision, "robot": self.robot.to_dict(),
+                                "source": self.robot.source})
+        self._record_event("server", f"softtwin {__version__} started: {self.robot.name}, "
+                           f"{self.robot.n_modules} modules, observer {self.observer_name}")
+        if self.inbox_pending():
+            self.loop.call_soon(self._drain)
+        if self.link is not None:
+            state = getattr(self.link, "state", CONNECTING)
+            self.loop.call_soon(self._on_link_state, state)
+            await self.loop.run_in_executor(self._safety_pool, self._open_link)
+
+    def inbox_pending(self) -> bool:
+        return bool(self._inbox)
+
+    def _open_link(self) -> None:
+        try:
+            self.link.open(0.0)
+        except Exception as exc:  # incompatible firmware: stay up, say so
+            log.error("link: %s", exc)
+
+    async def shutdown(self) -> None:
+        """Stop: abort any move, close the valves (CLOSE), close clients, link and recording."""
+        if self._closing:
+            return
+        self._closing = True
+        log.info("shutting down: closing the valves")
+        if self.move is not None:
+            self._end_move("stopped", "stopped", "the server is shutting down", close=False)
+        loop = asyncio.get_running_loop()
+        if self.guard is not None and self.guard.estopped:
+            # the link's close sends CLOSE: let the e-stop's venting (pulse_max) finish first
+            info = getattr(self.link, "info", None)
+            left = (getattr(info, "pulse_max_s", 2.0) or 2.0) - (time.monotonic() - self.guard.estop_t)
+            if left > 0:
+                log.info("waiting %.1f s for the e-stop venting to end", left)
+                await asyncio.sleep(min(left, 2.5))
+        elif self.guard is not None and self.link_state == READY:
+            try:
+                await asyncio.wait_for(loop.run_in_executor(self._safety_pool, self.guard.halt, "shutdown"), 2.0)
+            except (asyncio.TimeoutError, Exception):
+                log.error("shutdown: CLOSE not confirmed")
+        for c in list(self.clients.values()):
+            c.close_sender()
+            try:
+                await asyncio.wait_for(c.ws.close(1001, "server shutting down"), 1.0)
+            except Exception:
+                pass
+        for t in self._tasks:
+            t.cancel()
+        if self._hb_timer is not None:
+            self._hb_timer.cancel()
+        self.watchdog.stop()
+        if self.link is not None:
+            await loop.run_in_executor(self._safety_pool, self.link.close)
+        self._record_event("server", "stopped")
+        for pool in (self._control_pool, self._compute_pool, self._safety_pool):
+            pool.shutdown(wait=False, cancel_futures=True)
+        if self.recorder is not None:
+            await loop.run_in_executor(None, self.recorder.close)
+
+    # ================================================================== link callbacks (threads)
+    def on_telemetry(self, sample) -> None:
+        """Link reader thread: queue a sample, wake the loop once per burst (the frames of a
+        cycle are taken in as they come, so that the cycle's last frame finds little to do)."""
+        self._inbox.append(sample)
+        if not self._wake_pending and self.loop is not None:
+            self._wake_pending = True
+            try:
+                self.loop.call_soon_threadsafe(self._drain)
+            except RuntimeError:  # loop closed (shutdown)
+                pass
+
+    def on_link_state(self, state: str) -> None:
+        """Link threads: a state change, handled on the loop."""
+        if self.loop is not None:
+            try:
+                self.loop.call_soon_threadsafe(self._on_link_state, state)
+            except RuntimeError:
+                pass
+
+    # ================================================================== link state (loop)
+    @property
+    def link_api_state(self) -> str:
+        """``connecting`` (never ready yet), ``ready``, or ``unknown`` (lost)."""
+        if self.link_state == READY:
+            return "ready"
+        return "unknown" if self._ever_ready else "connecting"
+
+    def _on_link_state(self, state: str) -> None:
+        prev = self.link_state
+        if state == prev:
+            return
+        self.link_state = state
+        log.info("link %s -> %s", prev, state)
+        if state == READY:
+            first = not self._ever_ready
+            self._ever_ready = True
+            self._t_offset = None
+            self._pend_tof = self._pend_roll = self._pend_pitch = None
+            self._pend_t, self._pend_since = -math.inf, None
+            self.observer.reset()
+            self._epoch += 1
+            self.sensors = _Sensors(self.robot.n_modules)
+            self.estimate = None
+            self.valid = self._was_valid = False
+            self._check_robot_matches()
+            self.controller = self.controller_factory(self.robot, self.guard, self.link.info)
+            if not first:
+                if self.estop_latched:
+                    self.mode = "estop"
+                elif self._aborted_by_link or self.mode == "unknown":
+                    self.mode = "stopped" if self._aborted_by_link else "idle"
+                self._aborted_by_link = False
+                self._event("link_ready", "serial link ready again; nothing was replayed")
+            else:
+                info = self.link.info
+                self._record_event("link_ready", f"serial link ready: firmware {getattr(info, 'fw_version', '?')}")
+        elif prev == READY and state != CLOSED and not self._closing:
+            self.guard.disarm()
+            self.valid = self._was_valid = False
+            if self.move is not None:
+                self._aborted_by_link = True
+                self._end_move("stopped", "link_lost", "serial link lost: move aborted", close=False,
+                               event=False, halt=False)
+            self.mode = "unknown"
+            self.valid = self._was_valid = False
+            self._event("link_lost", f"serial link lost ({getattr(self.link, 'last_error', '') or state}); "
+                        "the firmware watchdog closes the valves")
+        self._push_state()
+
+    def _check_robot_matches(self) -> None:
+        info = getattr(self.link, "info", None)
+        self.robot_mismatch = None
+        if info is None:
+            return
+        want = tuple(self.robot.actuator_counts)
+        have = tuple(info.actuators)
+        if want != have:
+            self.robot_mismatch = (f"the robot description has {len(want)} modules with "
+                                   f"{','.join(map(str, want))} actuators, the firmware reports "
+                                   f"{info.modules} with {','.join(map(str, have))}")
+            log.error("robot mismatch: %s", self.robot_mismatch)
+
+    # ================================================================== telemetry (loop)
+    def _drain(self) -> None:
+        self.latency.cpu0 = time.thread_time()
+        self._wake_pending = False
+        inbox = self._inbox
+        if not inbox:
+            return
+        samples = []
+        while inbox:
+            samples.append(inbox.popleft())
+        M = self.robot.n_modules
+        tof, roll, pitch = self._pend_tof, self._pend_roll, self._pend_pitch
+        t_max = self._pend_t
+        probe = -math.inf
+        sensor_data = False
+        cycle_end = False
+        s_ = self.sensors
+        rec = self.recorder is not None
+        raw: list = []
+        for s in samples:
+            if self._t_offset is None:
+                self._t_offset = (s.host_t_s - self.t0) - s.t_s
+            t_obs = s.t_s + self._t_offset
+            if isinstance(s, ImuSample):
+                i = s.module - 1
+                if not 0 <= i < M:
+                    continue
+                s_.imu_ok[i] = s.ok
+                s_.imu_t[i] = s.host_t_s
+                if i == M - 1:
+                    cycle_end = True  # the firmware sends STA, then IMU 1..M: a cycle is complete
+                if s.ok:
+                    if roll is None:
+                        roll = np.full(M, np.nan)
+                        pitch = np.full(M, np.nan)
+                    roll[i] = s.roll_rad
+                    pitch[i] = s.pitch_rad
+                    s_.roll[i] = s.roll_rad
+                    s_.pitch[i] = s.pitch_rad
+                sensor_data = True
+                if rec:
+                    raw.append(s)
+            elif isinstance(s, TofSample):
+                i = s.module - 1
+                if not 0 <= i < M:
+                    continue
+                s_.tof_ok[i] = s.ok
+                s_.tof_t[i] = s.host_t_s
+                s_.tof_m[i] = s.distance_m if s.ok else None
+                if s.ok and s.distance_m is not None:
+                    if tof is None:
+                        tof = np.full(M, np.nan)
+                    elif math.isfinite(tof[i]):  # a second reading before a cycle ended: feed the first
+                        self._observe(t_max, tof, roll, pitch)
+                        tof = np.full(M, np.nan)
+                        roll = pitch = None
+                    tof[i] = s.distance_m
+                sensor_data = True
+                if rec:
+                    raw.append(s)
+            elif isinstance(s, StatusSample):
+                self._on_status(s)
+                if rec:
+                    raw.append(s)
+            else:
+                continue
+            if t_obs > t_max:
+                t_max = t_obs
+            if s.host_t_s > probe:
+                probe = s.host_t_s
+            if s.host_t_s < self._oldest_unsent:
+                self._oldest_unsent = s.host_t_s
+        now = time.monotonic()
+        self._last_telemetry_t = now
+        if raw:  # recorded after this callback: the state goes out first
+            self.loop.call_soon(self._record_samples, raw, self._t_offset)
+        pending = tof is not None or roll is not None
+        if pending and self._pend_since is None:
+            self._pend_since = now
+        if pending and (cycle_end or now - self._pend_since > self.PENDING_MAX_S):
+            # one observer update per telemetry cycle (its frames may come in several reads)
+            self._pend_tof = self._pend_roll = self._pend_pitch = None
+            self._pend_t, self._pend_since = -math.inf, None
+            self._observe(t_max, tof, roll, pitch)
+            self._after_estimate(probe if math.isfinite(probe) else None, True)
+            return
+        self._pend_tof, self._pend_roll, self._pend_pitch, self._pend_t = tof, roll, pitch, t_max
+        if sensor_data:
+            self._update_validity()
+        if self._force_push:  # a valve change: at once
+            self._after_estimate(probe if math.isfinite(probe) else None, False)
+
+    #: Readings wait at most this long for the end of their telemetry cycle [s].
+    PENDING_MAX_S = 0.025
+
+    def _flush_pending(self) -> None:
+        """Feed readings still waiting for their cycle's end (no cycle end came)."""
+        if self._pend_since is not None and time.monotonic() - self._pend_since > self.PENDING_MAX_S:
+            tof, roll, pitch, t = self._pend_tof, self._pend_roll, self._pend_pitch, self._pend_t
+            self._pend_tof = self._pend_roll = self._pend_pitch = None
+            self._pend_t, self._pend_since = -math.inf, None
+            self._observe(t, tof, roll, pitch)
+            if self.move is not None and self.mode == "moving":
+                self._control_step()
+
+    def _observe(self, t: float, tof, roll, pitch) -> None:
+        t = max(t, self._obs_last_t)
+        self._obs_last_t = t
+        est = self.observer.update(t, tof, roll, pitch)
+        self.estimate = est
+        if self.recorder is not None:
+            M = self.robot.n_modules
+            nan = [None] * M
+            self._record("/observer/input", {
+                "t_s": t, "epoch": self._epoch,
+                "tof_m": nan if tof is None else tof.tolist(),
+                "roll_rad": nan if roll is None else roll.tolist(),
+                "pitch_rad": nan if pitch is None else pitch.tolist()})
+            if self.loop is not None:
+                self.loop.call_soon(self._record_estimate, est)  # after the state went out
+            else:
+                self._record_estimate(est)
+        self._update_validity()
+
+    def _update_validity(self) -> None:
+        now = time.monotonic()
+        s = self.sensors
+        est = self.estimate
+        tof_fresh = 1.0  # the firmware reports a silent TOF as TIMEOUT after 0.42 s itself
+        imu_fresh = 0.5  # 25 telemetry periods at 50 Hz
+        ok = (self.link_state == READY and est is not None and est.valid
+              and all(s.tof_ok) and all(s.imu_ok)
+              and all(now - t < tof_fresh for t in s.tof_t) and all(now - t < imu_fresh for t in s.imu_t)
+              and bool(np.all(np.isfinite(est.pose.p_tip))))
+        self.valid = ok
+        if self._was_valid and not ok and self.link_state == READY:
+            bad = [i + 1 for i in range(self.robot.n_modules)
+                   if not (s.tof_ok[i] and s.imu_ok[i] and now - s.tof_t[i] < tof_fresh
+                           and now - s.imu_t[i] < imu_fresh)]
+            log.warning("sensors invalid: %s", [(i + 1, s.tof_ok[i], s.imu_ok[i], round(now - s.tof_t[i], 3),
+                                                 round(now - s.imu_t[i], 3)) for i in range(self.robot.n_modules)])
+            msg = f"sensors invalid on module(s) {', '.join(map(str, bad)) or '?'}"
+            if self.move is not None:
+                self._end_move("stopped", "sensor_invalid", msg + ": move stopped, valves closed")
+            else:
+                self._event("sensor_invalid", msg, {"modules": bad})
+        self._was_valid = ok
+
+    def _on_status(self, s: StatusSample) -> None:
+        N = self.robot.n_actuators
+        valves = s.valves if len(s.valves) == N else (s.valves + "-" * N)[:N]
+        if valves != self.valves:
+            self._force_push = True  # a valve change goes out at once (e-stop venting, stops)
+        self.valves = valves
+        self.fills_s = tuple(s.fills_s)
+        flags = int(s.faults)
+        self.fw_faults = flags
+        if flags & Fault.ESTOP and not self.estop_latched and s.host_t_s > self._reset_ack_t:
+            self.estop_latched = True
+            if self.move is not None:
+                self._end_move("estop", "estop", "emergency stop (robot): move aborted", close=False,
+                               event=False)
+            self.guard.disarm()
+            self.guard.mark_estopped()
+            self.mode = "estop"
+            self._event("estop", "emergency stop latched by the robot (e-stop input or firmware)",
+                        {"source": "firmware"})
+
+    def _after_estimate(self, probe_t: float | None, cycle_end: bool) -> None:
+        """After new telemetry: drive the closed loop; push a state at the end of a telemetry
+        cycle when one is due (a credit of ``state_rate_hz``), or at once for a valve change."""
+        now = time.monotonic()
+        credit = min(2.0, self._state_credit + (now - self._credit_t) * self.config.state_rate_hz)
+        if (cycle_end and credit >= 1.0) or self._force_push:
+            self._force_push = False
+            self._take_credit()
+            self._push_state(probe_t)
+        if self.move is not None and self.mode == "moving":
+            self._control_step()  # after the state: the control thread then competes for the GIL
+        if self.estimate_listeners and self.estimate is not None:
+            for fn in list(self.estimate_listeners):
+                try:
+                    fn(self, self.estimate)
+                except Exception:
+                    log.exception("estimate listener failed")
+
+    # ================================================================== state
+    def _build_state(self) -> dict:
+        """The state message without its per-client ``lease``."""
+        est = self.estimate
+        M = self.robot.n_modules
+        valid = self.valid
+        platforms: list = []
+        lengths: list = [None] * self.robot.n_actuators
+        tip = None
+        heights = [None] * M
+        if est is not None:
+            pose = est.pose
+            if np.isfinite(pose.p_upper).all() and np.isfinite(pose.lengths).all():
+                P = np.round(pose.p_upper * 1e3, 3).tolist()
+                Nrm = np.round(pose.R_upper[:, :, 2], 5).tolist()
+                platforms = [{"position_mm": p, "normal": n} for p, n in zip(P, Nrm)]
+                lengths = np.round(pose.lengths * 1e3, 3).tolist()
+                if valid:
+                    tip = np.round(pose.p_tip * 1e3, 3).tolist()
+            h = (est.height + self.geo.tof_offset) * 1e3
+            heights = [round(v, 2) if v == v else None for v in h.tolist()]  # NaN != NaN
+        s = self.sensors
+        sensors = [{
+            "tof_mm": None if tof is None else round(tof * 1e3, 1),
+            "tof_filtered_mm": h,
+            "roll_deg": None if r is None else round(math.degrees(r), 2),
+            "pitch_deg": None if p is None else round(math.degrees(p), 2),
+            "tof_ok": tok, "imu_ok": iok,
+        } for tof, h, r, p, tok, iok in zip(s.tof_m, heights, s.roll, s.pitch, s.tof_ok, s.imu_ok)]
+        faults = _fault_names(self.fw_faults) if self.link_state == READY else []
+        if self.estop_latched and "ESTOP" not in faults:
+            faults.append("ESTOP")
+        if self.robot_mismatch:
+            faults.append("ROBOT_MISMATCH")
+        target = self.target.preview if self.target is not None else None
+        error = None
+        if target is not None and valid and est is not None:
+            k = M if self.target.platform is None else self.target.platform - 1
+            error = round(float(np.linalg.norm(est.pose.platform(k) - self.target.position)) * 1e3, 2)
+        self.seq += 1
+        return {
+            "type": "state", "seq": self.seq, "t_s": round(self.now_s(), 4),
+            "link": self.link_api_state, "mode": self.mode_api, "valid": valid,
+            "tip_mm": tip, "platforms": platforms, "lengths_mm": lengths, "sensors": sensors,
+            "valves": self.valves if self.link_state == READY else "-" * self.robot.n_actuators,
+            "faults": faults, "target": target, "error_mm": error, "observer": self.observer_name,
+        }
+
+    @property
+    def mode_api(self) -> str:
+        if self.link_state != READY and self._ever_ready:
+            return "unknown"
+        return self.mode
+
+    def _push_state(self, probe_t: float | None = None) -> None:
+        """Build one state and queue it for every client (encoded once)."""
+        self._last_state_t = time.monotonic()
+        if not self.clients:
+            self._oldest_unsent = math.inf
+            return
+        body = json.dumps(self._build_state(), separators=(",", ":"))[:-1]
+        holder = self.lease.holder
+        h = json.dumps(holder)
+        mine = f'{body},"lease":{{"holder":{h},"you":true}}}}'
+        other = f'{body},"lease":{{"holder":{h},"you":false}}}}'
+        clients = list(self.clients.values())
+        oldest, self._oldest_unsent = self._oldest_unsent, math.inf
+        if probe_t is not None:
+            self.latency.add_probe(probe_t, min(oldest, probe_t), len(clients))
+        mine_f, other_f = text_frame(mine.encode()), text_frame(other.encode())
+        for c in clients:
+            if c.session == holder:
+                c.enqueue(mine, is_state=True, probe_t=probe_t, frame=mine_f)
+            else:
+                c.enqueue(other, is_state=True, probe_t=probe_t, frame=other_f)
+
+    async def _state_timer(self) -> None:
+        """Keep at least 1 / 1.2 of the state rate when telemetry does not drive it (no link,
+        slow or irregular telemetry)."""
+        period = 1.0 / self.config.state_rate_hz
+        while True:
+            now = time.monotonic()
+            due = self._last_state_t + 1.2 * period
+            if now < due:
+                await asyncio.sleep(due - now)
+                continue
+            if self._inbox:
+                self._drain()
+            self._flush_pending()
+            self._update_validity()
+            self._take_credit()
+            self._push_state()
+
+    def _take_credit(self) -> bool:
+        """Spend one state credit (earned at ``state_rate_hz``); True if one was there."""
+        now = time.monotonic()
+        self._state_credit = min(2.0, self._state_credit + (now - self._credit_t) * self.config.state_rate_hz)
+        self._credit_t = now
+        had = self._state_credit >= 1.0
+        self._state_credit = max(-1.0, self._state_credit - 1.0)
+        return had
+
+    # ================================================================== periodic checks
+    async def _ticker(self) -> None:
+        period = 0.02
+        while True:
+            await asyncio.sleep(period)
+            self.watchdog.beat()
+            now = time.monotonic()
+            if self._stall_flag is not None:
+                gap, self._stall_flag = self._stall_flag, None
+                if self.move is not None:
+                    self._end_move("stopped", "stopped",
+                                   f"event loop stalled for {gap * 1e3:.0f} ms: valves closed", close=False)
+            for c in list(self.clients.values()):
+                if not c.closed and c.stalled(now):
+                    c.drop(f"its socket took nothing for {c.send_timeout_s:g} s")
+            if self.link is not None and hasattr(self.link, "telemetry"):
+                self.link.telemetry.drain()  # the callback already has them
+            self.watchdog.armed = self.move is not None
+
+    def _on_stall(self, gap: float) -> None:
+        """Watchdog thread: the loop is stuck while a move runs: close the valves now."""
+        if self.guard is not None:
+            self.guard.halt(f"event loop stalled {gap * 1e3:.0f} ms")
+        self._stall_flag = gap
+
+    # ================================================================== recording
+    def _record(self, topic: str, obj: dict, t_ns: int | None = None) -> None:
+        if self.recorder is not None:
+            self.recorder.write(topic, obj, t_ns)
+
+    def _record_event(self, kind: str, message: str, data: dict | None = None) -> None:
+        obj = {"kind": kind, "message": message, "t_s": self.now_s()}
+        if data:
+            obj["data"] = data
+        self._record("/events", obj)
+
+    def _record_samples(self, samples: list, offset: float) -> None:
+        """Record raw telemetry samples (SI; ``t_s`` on the observer's time axis)."""
+        t0 = self.t0
+        for s in samples:
+            t_obs = s.t_s + offset
+            host = s.host_t_s - t0
+            if isinstance(s, ImuSample):
+                self._record("/sensors/imu", {"module": s.module, "roll_rad": s.roll_rad,
+                                              "pitch_rad": s.pitch_rad, "calib": s.calib,
+                                              "status": s.status, "fw_t_s": s.t_s, "t_s": t_obs,
+                                              "host_t_s": host, "seq": s.seq})
+            elif isinstance(s, TofSample):
+                self._record("/sensors/tof", {"module": s.module, "distance_m": s.distance_m,
+                                              "status": s.status, "fw_t_s": s.t_s, "t_s": t_obs,
+                                              "host_t_s": host, "seq": s.seq})
+            else:
+                self._record("/sensors/status", {
+                    "faults": int(s.faults), "fault_names": _fault_names(int(s.faults)),
+                    "valves": s.valves, "fills_s": list(s.fills_s), "rx_bad": s.rx_bad,
+                    "fw_t_s": s.t_s, "t_s": t_obs, "host_t_s": host, "seq": s.seq})
+
+    def _record_estimate(self, est) -> None:
+        from ..recording import foxglove_time, quaternion_from_matrix, scene_update
+
+        pose = est.pose
+        finite = bool(np.all(np.isfinite(pose.p_upper)))
+        t_ns = self.recorder.now_ns()
+        self._record("/estimate", {
+            "t_s": est.t, "observer": self.observer_name, "valid": bool(est.valid),
+            "tip_m": pose.p_tip.tolist() if finite else None,
+            "upper_m": pose.p_upper.tolist() if finite else [],
+            "normals": pose.normals.tolist() if finite else [],
+            "height_m": est.height.tolist(), "lengths_m": pose.lengths.tolist(),
+            "epoch": self._epoch}, t_ns)
+        if self.truth is not None:
+            try:
+                tp = self.truth()
+                self._record("/truth", {"t_s": est.t, "tip_m": tp.p_tip.tolist(),
+                                        "upper_m": tp.p_upper.tolist(),
+                                        "lengths_m": tp.lengths.tolist()}, t_ns)
+            except Exception:
+                log.debug("truth unavailable", exc_info=True)
+        if not finite:
+            return
+        ts = foxglove_time(t_ns)
+        M = self.robot.n_modules
+        frames = [(f"platform_{i + 1}", pose.p_upper[i], pose.R_upper[i]) for i in range(M)]
+        frames.append(("tip", pose.p_tip, pose.R_upper[M - 1]))
+        for name, p, R in frames:
+            self._record("/tf", {"timestamp": ts, "parent_frame_id": "world", "child_frame_id": name,
+                                 "translation": {"x": p[0], "y": p[1], "z": p[2]},
+                                 "rotation": quaternion_from_matrix(R)}, t_ns)
+        q = quaternion_from_matrix(pose.R_upper[M - 1])
+        self._record("/tip_pose", {"timestamp": ts, "frame_id": "world",
+                              "pose": {"position": {"x": pose.p_tip[0], "y": pose.p_tip[1], "z": pose.p_tip[2]},
+                                       "orientation": q}}, t_ns)
+        self._scene_n = getattr(self, "_scene_n", 0) + 1
+        if self._scene_n % 5 == 1:  # the scene at about 10 Hz
+            target = self.target.position if self.target is not None else None
+            self._record("/scene", scene_update(self.geo, pose, t_ns, target), t_ns)
+
+    def _on_command(self, verb: str, args: tuple, result, t: float) -> None:
+        """Any thread: a command went to the robot."""
+        self._record("/commands", {"source": "server", "session": None, "type": verb,
+                                   "message": {"args": list(args)}, "ok": bool(result.ok),
+                                   "reason": result.reason, "t_s": t - self.t0})
+        if not result.ok and result.reason in ("not ready", "link lost", "closed"):
+            log.info("%s %s: %s %s", verb, args, result.reason, result.detail)
+        elif not result.ok and result.reason not in ("disarmed",):
+            log.warning("%s %s: %s %s", verb, args, result.reason, result.detail)
+
+    # ================================================================== clients
+    def check_token(self, token: Any) -> bool:
+        """Constant-time comparison with the server's token."""
+        if not isinstance(token, str):
+            return False
+        return hmac.compare_digest(token.encode("utf-8"), self.config.token.encode("utf-8"))
+
+    def add_client(self, ws: Any, hello: dict) -> Client:
+        """Register an authenticated client; queue welcome, robot and lease_state."""
+        session = new_session_id()
+        while session in self.clients:
+            session = new_session_id()
+        name = hello.get("client") or f"client-{session}"
+        c = Client(ws, session, name, rate_per_s=self.config.max_messages_per_s,
+                   send_queue_max=self.config.send_queue_max, send_timeout_s=self.config.send_timeout_s,
+                   on_sent=self.latency.sent)
+        self.clients[session] = c
+        c.task = asyncio.create_task(c.run_sender(), name=f"send-{session}")
+        role = "viewer"
+        if hello["role"] == "operator" and self.lease.holder is None:
+            self._set_holder(session, announce=False)
+            role = "operator"
+        log.info("client %s (%s) connected as %s%s", session, name, role,
+                 "" if role == hello["role"] else " (the lease is held)")
+        self._record("/commands", {"source": "client", "session": session, "type": "hello",
+                                   "message": {"role": hello["role"], "client": name}, "t_s": self.now_s()})
+        cfg = self.config
+        c.enqueue(json.dumps({
+            "type": "welcome", "protocol": PROTOCOL, "server": f"softtwin {__version__}",
+            "session": session, "role": role, "observers": list(OBSERVERS),
+            "observer": self.observer_name, "heartbeat_timeout_ms": cfg.heartbeat_timeout_s * 1e3,
+            "state_rate_hz": cfg.state_rate_hz,
+            "limits": {"max_message_bytes": cfg.max_message_bytes,
+                       "max_messages_per_s": cfg.max_messages_per_s}}))
+        c.enqueue(self._robot_message())
+        if role == "operator":
+            self._broadcast_lease()
+        else:
+            c.enqueue(self._lease_message(session))
+        return c
+
+    def remove_client(self, c: Client) -> None:
+        """A client left (closed, dropped, refused)."""
+        c.close_sender()
+        if self.clients.pop(c.session, None) is None:
+            return
+        log.info("client %s (%s) disconnected%s", c.session, c.name,
+                 f" ({c.dropped_reason})" if c.dropped_reason else "")
+        if self.lease.holder == c.session:
+            if self.move is not None:
+                self._end_move("stopped", "operator_lost",
+                               "the operator disconnected: move stopped, valves closed")
+            self._set_holder(None)
+
+    def _robot_message(self) -> str:
+        msg = {"type": "robot", "robot": self.robot.to_dict(), "revision": self.revision}
+        if self._workspace is not None:
+            msg["workspace_mm"] = self._workspace
+        return json.dumps(msg, separators=(",", ":"))
+
+    def _compute_workspace(self):
+        n = self.config.workspace_samples
+        if n <= 0:
+            return None
+        rng = np.random.default_rng(0)
+        lo, hi = self.geo.flat_limits()
+        L = lo + (hi - lo) * rng.uniform(0.0, 1.0, (n, lo.size))
+        pose = kin.fk_lengths(self.geo, L)
+        P = np.round(pose.p_upper * 1e3, 1)  # (n, M, 3)
+        return [P[:, i, :].tolist() for i in range(self.geo.n_modules)]
+
+    def _lease_message(self, session: str) -> str:
+        return json.dumps({"type": "lease_state", "holder": self.lease.holder,
+                           "you": self.lease.holder == session})
+
+    def _broadcast_lease(self) -> None:
+        for s, c in self.clients.items():
+            c.enqueue(self._lease_message(s))
+
+    def _set_holder(self, session: str | None, announce: bool = True) -> None:
+        self.lease.holder = session
+        self.lease.since = time.monotonic()
+        log.info("lease: %s", f"held by {session}" if session else "free")
+        self._record_event("lease", f"lease {'held by ' + session if session else 'free'}")
+        if announce:
+            self._broadcast_lease()
+
+    def _broadcast(self, msg: dict) -> None:
+        text = json.dumps(msg, separators=(",", ":"))
+        for c in list(self.clients.values()):
+            c.enqueue(text)
+
+    def _event(self, kind: str, message: str, data: dict | None = None) -> None:
+        msg: dict = {"type": "event", "kind": kind, "message": message}
+        if data:
+            msg["data"] = data
+        log.info("event %s: %s", kind, message)
+        self._record_event(kind, message, data)
+        self._broadcast(msg)
+
+    @staticmethod
+    def _error(c: Client, code: str, message: str, ref: str | None) -> None:
+        msg = {"type": "error", "code": code, "message": message}
+        if ref:
+            msg["ref"] = ref
+        c.enqueue(json.dumps(msg))
+
+    # ================================================================== messages
+    def handle_text(self, c: Client, text: str | bytes) -> str | None:
+        """Handle one message of an authenticated client.
+
+        Returns
+        -------
+        str or None
+            ``"flood"`` when the connection must be closed (1008), else None.
+        """
+        now = time.monotonic()
+        c.last_rx = now
+        if self.lease.holder == c.session and self.move is not None:
+            self._arm_heartbeat()
+        if isinstance(text, (bytes, bytearray, memoryview)):
+            self._error(c, "bad_message", "binary messages are not accepted: send JSON text", None)
+            return None
+        try:
+            msg = parse_json(text)
+            mtype = validate_client_message(msg)
+        except MessageError as e:
+            if not self._rate_ok(c, now, None):
+                return "flood" if c.flood.score > 2 * self.config.max_messages_per_s else None
+            self._error(c, e.code, e.message, e.ref)
+            return None
+        if mtype == "estop":  # never rate limited
+            c.bucket.take(now)
+            self.estop(c)
+            return None
+        if not self._rate_ok(c, now, mtype):
+            return "flood" if c.flood.score > 2 * self.config.max_messages_per_s else None
+        try:
+            self._dispatch(c, mtype, msg)
+        except MessageError as e:
+            self._error(c, e.code, e.message, e.ref or mtype)
+        except Exception as exc:  # a bug must not drop the connection or the server
+            log.exception("handling %s", mtype)
+            self._error(c, "bad_message", f"internal error handling {mtype}: {exc}", mtype)
+        return None
+
+    def _rate_ok(self, c: Client, now: float, mtype: str | None) -> bool:
+        if c.bucket.take(now):
+            return True
+        c.flood.add(now)
+        if now - c.last_rate_error >= 0.1:  # at most 10 refusals a second are answered
+            c.last_rate_error = now
+            self._error(c, "rate_limited",
+                        f"more than {self.config.max_messages_per_s:g} messages per second: refused",
+                        mtype)
+        return False
+
+    def _dispatch(self, c: Client, mtype: str, msg: dict) -> None:
+        if mtype == "heartbeat":
+            return
+        if mtype == "ping":
+            out = {"type": "pong", "t_s": round(self.now_s(), 4)}
+            if "id" in msg:
+                out["id"] = msg["id"]
+            c.enqueue(json.dumps(out))
+            return
+        if mtype == "hello":
+            raise MessageError("bad_message", "hello: already authenticated", "hello")
+        if mtype == "lease":
+            self._lease_request(c, msg["action"])
+            return
+        if mtype in OPERATOR_TYPES and self.lease.holder != c.session:
+            if self.lease.holder is None:
+                raise MessageError("forbidden", f"{mtype}: only the operator may do this; "
+                                   "take the lease first (lease acquire)", mtype)
+            holder = self.clients.get(self.lease.holder)
+            raise MessageError("lease_held", f"{mtype}: the lease is held by {self.lease.holder}"
+                               f"{f' ({holder.name})' if holder else ''}", mtype)
+        self._record("/commands", {"source": "client", "session": c.session, "type": mtype,
+                                   "message": msg, "t_s": self.now_s()})
+        if mtype == "set_target":
+            self._set_target(msg.get("platform"), msg["position_mm"], mtype)
+        elif mtype == "move":
+            asyncio.create_task(self._move_request(c, msg))
+        elif mtype == "stop":
+            self.stop(c)
+        elif mtype == "reset":
+            asyncio.create_task(self._reset_request(c))
+        elif mtype == "set_geometry":
+            self._set_geometry(msg["robot"])
+        elif mtype == "set_observer":
+            self._set_observer(msg["name"])
+
+    # --- lease ------------------------------------------------------------------------------
+    def _lease_request(self, c: Client, action: str) -> None:
+        holder = self.lease.holder
+        if action == "release":
+            if holder != c.session:
+                raise MessageError("forbidden", "lease release: you do not hold the lease", "lease")
+            if self.move is not None:
+                self._end_move("stopped", "stopped", "the operator released the lease: move stopped")
+            self._set_holder(None)
+            return
+        if holder == c.session:
+            c.enqueue(self._lease_message(c.session))
+            return
+        if holder is not None:
+            h = self.clients.get(holder)
+            silent = time.monotonic() - (h.last_rx if h else -math.inf)
+            if h is not None and silent < self.lease.timeout_s:
+                raise MessageError("lease_held", f"lease acquire: held by {holder} ({h.name}), "
+                                   f"active {silent:.1f} s ago (take-over after "
+                                   f"{self.lease.timeout_s:g} s of silence)", "lease")
+            if self.move is not None:
+                self._end_move("stopped", "operator_lost", "the operator was silent: lease taken over")
+            log.info("lease taken over from %s (silent %.1f s) by %s", holder, silent, c.session)
+        self._set_holder(c.session)
+
+    # --- target -----------------------------------------------------------------------------
+    def _check_target(self, platform, position_mm, ref: str) -> tuple[int | None, np.ndarray]:
+        M = self.robot.n_modules
+        if platform is not None:
+            platform = int(platform)
+            if not 1 <= platform <= M:
+                raise MessageError("invalid_target", f"platform: this robot has {M} platforms "
+                                   f"(1..{M}; null = the tip), got {platform}", ref)
+        pos = np.asarray(position_mm, float) * MM
+        limit = max(1.0, 5.0 * self.robot.rest_height())
+        for i, v in enumerate(pos):
+            if not math.isfinite(v):
+                raise MessageError("invalid_target", f"position_mm[{i}]: must be a finite number", ref)
+            if abs(v) > limit:
+                raise MessageError("invalid_target", f"position_mm[{i}]: {v / MM:g} mm is outside the "
+                                   f"sane range (+-{limit / MM:g} mm)", ref)
+        return platform, pos
+
+    def _set_target(self, platform, position_mm, ref: str) -> _Target:
+        platform, pos = self._check_target(platform, position_mm, ref)
+        self._target_rev += 1
+        self.target = _Target(platform, pos, self._target_rev,
+                              self.target.preview if self.target is not None else None)
+        # the preview of a previous target is not this one's: it is replaced when the IK is done
+        if self.target.preview is not None:
+            self.target.preview = None
+        self._schedule_ik()
+        return self.target
+
+    def _schedule_ik(self) -> None:
+        if self._ik_busy or self.target is None or self.loop is None:
+            return
+        tgt = self.target
+        self._ik_busy = True
+        est = self.estimate
+        initial = est.pose.lengths if est is not None and np.all(np.isfinite(est.pose.lengths)) else None
+        geo = self.geo
+        fut = self._compute_pool.submit(_ik_preview, geo, tgt.position, tgt.platform, initial)
+        fut.add_done_callback(lambda f: self.loop.call_soon_threadsafe(self._ik_done, tgt, geo, f))
+
+    def _ik_done(self, tgt: _Target, geo, fut) -> None:
+        self._ik_busy = False
+        try:
+            preview = fut.result()
+        except Exception:
+            log.exception("IK preview failed")
+            preview = None
+        if self.target is tgt and geo is self.geo:
+            tgt.preview = preview
+        elif self.target is not None:
+            self._schedule_ik()  # latest set_target wins
+
+    # --- move -------------------------------------------------------------------------------
+    async def _move_request(self, c: Client, msg: dict) -> None:
+        async with self._cmd_lock:
+            try:
+                await self._start_move(c, msg)
+            except MessageError as e:
+                self._error(c, e.code, e.message, "move")
+
+    async def _start_move(self, c: Client, msg: dict) -> None:
+        if self.lease.holder != c.session:
+            raise MessageError("lease_held", "move: you no longer hold the lease", "move")
+        if "position_mm" in msg:
+            self._set_target(msg.get("platform"), msg["position_mm"], "move")
+        elif "platform" in msg and (self.target is None or msg["platform"] != self.target.platform):
+            raise MessageError("invalid_target", "platform: not the platform of the current target; "
+                               "give position_mm with it (or set the target with set_target)", "move")
+        if self.estop_latched or self.mode == "estop":
+            raise MessageError("fault", "move: the emergency stop is latched; send reset first", "move")
+        if self.link_state != READY:
+            raise MessageError("not_ready", f"move: the serial link is {self.link_api_state}", "move")
+        if self.robot_mismatch:
+            raise MessageError("not_ready", f"move: {self.robot_mismatch}", "move")
+        if not self.valid or self.estimate is None:
+            raise MessageError("not_ready", "move: the sensors are not all valid (the pose is unknown)", "move")
+        if self.target is None:
+            raise MessageError("invalid_target", "move: no target (send set_target, or position_mm here)", "move")
+        tol_m = float(msg.get("tolerance_mm", self.config.tolerance_mm)) * MM
+        tgt = self.target
+        if self.move is not None:  # a new target while moving: the old move ends here
+            self._end_move("stopped", None, "replaced by a new move", close=False, event=False, halt=False)
+        self._move_gen += 1
+        gen = self._move_gen
+        est = self._estimate_for_control()
+        self.guard.arm()
+        self.watchdog.armed = True
+        try:
+            res = await self.loop.run_in_executor(
+                self._control_pool, self._start_job, gen, tgt.position.copy(), tgt.platform, tol_m, est)
+        except Exception as exc:
+            log.exception("move start failed")
+            self.guard.disarm()
+            raise MessageError("not_ready", f"move: {exc}", "move") from None
+        if gen != self._move_gen or res is None:
+            # stopped (or replaced) while starting: make sure it is really stopped
+            self._control_pool.submit(self._stop_job, "stopped", self.controller)
+            return
+        if not res.ok:
+            self.guard.disarm()
+            self.watchdog.armed = self.move is not None
+            reason = res.reason or "refused"
+            if res.ik is not None and reason.startswith("unreachable"):
+                raise MessageError("unreachable", f"move: {reason}", "move") from None
+            if reason.startswith("sensor"):
+                raise MessageError("not_ready", f"move: {reason}", "move")
+            raise MessageError("invalid_target", f"move: {reason}", "move")
+        self.move = _Move(gen, tgt.position.copy(), tgt.platform, tol_m, time.monotonic(), c.session)
+        self.mode = "moving"
+        p = (tgt.position * 1e3).round(2).tolist()
+        where = "the tip" if tgt.platform is None else f"platform {tgt.platform}"
+        self._event("move_started", f"moving {where} to ({p[0]:g}, {p[1]:g}, {p[2]:g}) mm "
+                    f"within {tol_m * 1e3:g} mm",
+                    {"target_mm": p, "platform": tgt.platform, "tolerance_mm": tol_m * 1e3})
+        self._arm_heartbeat()
+        self._push_state()
+
+    def _start_job(self, gen, target_m, platform, tol_m, est):
+        """Control thread: start the closed loop."""
+        if gen != self._move_gen:
+            return None
+        ctl = self.controller
+        ctl.tolerance_m = tol_m
+        ctl.margin_m = min(1e-3, tol_m / 3)
+        ctl.timeout_s = self.config.move_timeout_s
+        return ctl.start(target_m, platform, time.monotonic(), est)
+
+    def _stop_job(self, reason: str, controller):
+        """Control thread: stop the closed loop (it closes the valves through the guard)."""
+        try:
+            controller.stop(reason)
+        except Exception:
+            log.exception("controller stop failed")
+
+    def _estimate_for_control(self):
+        est = self.estimate
+        if est is not None and est.valid and not self.valid:
+            est = dataclasses.replace(est, valid=False)
+        return est
+
+    def _control_step(self) -> None:
+        if self._control_busy:
+            self._control_pending = True
+            return
+        self._control_busy = True
+        self._control_pending = False
+        gen = self._move_gen
+        est = self._estimate_for_control()
+        fills = self.fills_s
+        fut = self._control_pool.submit(self._control_job, gen, est, fills)
+        loop = self.loop
+        fut.add_done_callback(lambda f: loop.call_soon_threadsafe(self._control_done, gen, f))
+
+    def _control_job(self, gen, est, fills):
+        """Control thread: one closed-loop update."""
+        if gen != self._move_gen:
+            return None
+        ctl = self.controller
+        if fills is not None and hasattr(ctl, "budget"):
+            ctl.budget.sync(np.asarray(fills, float))
+        return ctl.update(time.monotonic(), est)
+
+    def _control_done(self, gen: int, fut) -> None:
+        self._control_busy = False
+        try:
+            status = fut.result()
+        except Exception as exc:
+            log.exception("closed loop failed")
+            status = None
+            if gen == self._move_gen and self.move is not None:
+                self._end_move("stopped", "stopped", f"closed loop error: {exc}: valves closed")
+        if gen == self._move_gen and self.move is not None and status is not None:
+            self.move.last_status = status
+            self._handle_status(status)
+        if self._control_pending and self.move is not None and self.mode == "moving":
+            self._control_step()
+
+    def _handle_status(self, st) -> None:
+        if st.mode == "moving":
+            return
+        data = {"error_mm": round(st.error_m * 1e3, 2) if math.isfinite(st.error_m) else None,
+                "time_s": round(st.elapsed_s, 2), "pulses": st.pulses}
+        if st.mode == "reached":
+            tol = self.move.tolerance_m * 1e3
+            self._end_move("idle", "reached", f"reached within {tol:g} mm in {st.elapsed_s:.1f} s",
+                           close=False, data=data, halt=False)
+        elif st.mode == "timeout":
+            self._end_move("stopped", "timeout", st.reason or "time-out", data=data)
+        elif st.reason.startswith("sensor"):
+            self._end_move("stopped", "sensor_invalid", st.reason, data=data)
+        else:
+            self._end_move("stopped", "stopped", st.reason or st.mode, data=data)
+
+    def _end_move(self, mode: str, kind: str | None, message: str, *, close: bool = True,
+                  event: bool = True, data: dict | None = None, halt: bool = True) -> None:
+        """End the running move: disarm, close the valves (safety thread), set the mode."""
+        self._move_gen += 1
+        self.move = None
+        self.watchdog.armed = False
+        if self._hb_timer is not None:
+            self._hb_timer.cancel()
+            self._hb_timer = None
+        if self.guard is not None:
+            self.guard.disarm()
+            if halt and self.link_state == READY:
+                self._safety_pool.submit(self.guard.halt, kind or "stop")
+            if self.controller is not None:
+                self._control_pool.submit(self._stop_job, message, self.controller)
+        self.mode = "estop" if self.estop_latched else mode
+        if kind and event:
+            self._event(kind, message, data)
+        self._push_state()
+
+    # --- heartbeat ----------------------------------------------------------------------
+    def _arm_heartbeat(self) -> None:
+        if self._hb_timer is None and self.loop is not None:
+            self._hb_timer = self.loop.call_later(self.config.heartbeat_timeout_s, self._heartbeat_check)
+
+    def _heartbeat_check(self) -> None:
+        self._hb_timer = None
+        if self.move is None:
+            return
+        holder = self.clients.get(self.lease.holder) if self.lease.holder else None
+        now = time.monotonic()
+        last = holder.last_rx if holder is not None else -math.inf
+        left = last + self.config.heartbeat_timeout_s - now
+        if left > 0:
+            self._hb_timer = self.loop.call_later(left, self._heartbeat_check)
+            return
+        silent_ms = (now - last) * 1e3 if math.isfinite(last) else None
+        self._end_move("stopped", "operator_lost",
+                       f"no message from the operator for {self.config.heartbeat_timeout_s * 1e3:.0f} ms: "
+                       "move stopped, valves closed",
+                       data={"silent_ms": round(silent_ms, 1) if silent_ms else None})
+
+    # --- stop / estop / reset -----------------------------------------------------------
+    def stop(self, c: Client | None = None) -> None:
+        """Stop the move (or just close every valve): mode stopped."""
+        if self.move is not None:
+            self._end_move("stopped", "stopped", "stopped by the operator: valves closed")
+        else:
+            if self.guard is not None and self.link_state == READY:
+                self._safety_pool.submit(self.guard.halt, "stop")
+            self._event("stopped", "valves closed (no move was running)")
+
+    def estop(self, c: Client | None = None) -> None:
+        """Emergency stop from any client: ESTOP to the firmware now, mode estop until reset."""
+        t_rx = time.monotonic()
+        who = f"{c.session} ({c.name})" if c is not None else "server"
+        self._record("/commands", {"source": "client", "session": c.session if c else None,
+                                   "type": "estop", "message": {}, "t_s": self.now_s()})
+        if self.guard is not None:
+            self.guard.mark_estopped()  # from now on no CLOSE cuts the venting
+            fut = self._safety_pool.submit(self.guard.estop)
+            fut.add_done_callback(lambda f: self._estop_sent(f, t_rx))
+        was_moving = self.move is not None
+        self.estop_latched = True
+        if was_moving:
+            self._end_move("estop", None, "emergency stop", close=False, event=False, halt=False)
+        self.mode = "estop"
+        self._event("estop", f"emergency stop by {who}: every actuator vents", {"source": who})
+
+    def _estop_sent(self, fut, t_rx: float) -> None:
+        """Safety thread: log the ESTOP outcome."""
+        try:
+            r = fut.result()
+        except Exception as exc:
+            log.error("ESTOP failed: %s", exc)
+            return
+        dt = (time.monotonic() - t_rx) * 1e3
+        if r.ok:
+            log.warning("ESTOP acknowledged %.1f ms after the request", dt)
+        else:
+            log.error("ESTOP not confirmed (%s %s): the firmware watchdog closes the valves",
+                      r.reason, r.detail)
+
+    async def _reset_request(self, c: Client) -> None:
+        async with self._cmd_lock:
+            if self.link_state != READY:
+                self._error(c, "not_ready", f"reset: the serial link is {self.link_api_state}", "reset")
+                return
+            r = await self.loop.run_in_executor(self._safety_pool, self.guard.reset_faults)
+            if not r.ok:
+                if r.reason == "FAULT":
+                    self._error(c, "fault", "reset: refused, the emergency-stop input is still pressed", "reset")
+                else:
+                    self._error(c, "not_ready", f"reset: {r.reason} {r.detail}".strip(), "reset")
+                return
+            self._reset_ack_t = time.monotonic()
+            was = self.estop_latched
+            self.estop_latched = False
+            if self.mode in ("estop", "stopped"):
+                self.mode = "idle"
+            self._event("reset", "faults cleared" + (" (emergency stop released)" if was else ""))
+            self._push_state()
+
+    # --- geometry / observer ------------------------------------------------------------
+    def _set_geometry(self, data: dict) -> None:
+        if self.move is not None or self.mode == "moving":
+            raise MessageError("busy", "set_geometry: refused while moving (stop first)", "set_geometry")
+        try:
+            robot = robot_from_dict(data, "set_geometry")
+        except RobotError as e:
+            raise MessageError("invalid_geometry", str(e), "set_geometry") from None
+        info = getattr(self.link, "info", None) if self.link is not None else None
+        if info is not None and tuple(info.actuators) != robot.actuator_counts:
+            raise MessageError("invalid_geometry", (
+                f"set_geometry: modules: the connected robot has {info.modules} modules with "
+                f"{','.join(map(str, info.actuators))} actuators; the description has "
+                f"{robot.n_modules} with {','.join(map(str, robot.actuator_counts))}"), "set_geometry")
+        self._apply_robot(robot)
+        self._event("geometry", f"robot description replaced (revision {self.revision})",
+                    {"revision": self.revision})
+
+    def _apply_robot(self, robot: Robot) -> None:
+        self.robot = robot
+        self._wake_module = robot.n_modules
+        self.revision += 1
+        self.geo = kin.Geometry.of(robot)
+        self._rebuild_observer()
+        self._check_robot_matches()
+        if self.guard is not None:
+            self.controller = self.controller_factory(robot, self.guard, getattr(self.link, "info", None))
+        self._workspace = self._compute_workspace()
+        if self.target is not None:
+            if self.target.platform is not None and self.target.platform > robot.n_modules:
+                self.target = None
+            else:
+                self.target.preview = None
+                self._schedule_ik()
+        self._record("/robot", {"revision": self.revision, "robot": robot.to_dict(), "source": "set_geometry"})
+        text = self._robot_message()
+        for c in list(self.clients.values()):
+            c.enqueue(text)
+
+    def _rebuild_observer(self) -> None:
+        """A new observer, primed with the latest readings (the pose stays known)."""
+        self.observer = make_observer(self.observer_name, self.robot)
+        self._epoch += 1
+        s = self.sensors
+        M = self.robot.n_modules
+        if len(s.tof_m) != M:
+            self.sensors = _Sensors(M)
+            self.estimate = None
+            return
+        f = lambda v: np.nan if v is None else v  # noqa: E731
+        tof = np.array([f(v) for v in s.tof_m])
+        roll = np.array([f(v) for v in s.roll])
+        pitch = np.array([f(v) for v in s.pitch])
+        self._observe(self._obs_last_t if math.isfinite(self._obs_last_t) else 0.0, tof, roll, pitch)
+
+    def _set_observer(self, name: str) -> None:
+        if name not in OBSERVERS:
+            raise MessageError("bad_message", f"name: unknown observer {name!r} "
+                               f"(known: {', '.join(OBSERVERS)})", "set_observer")
+        if name == self.observer_name:
+            return
+        self.observer_name = name
+        self._rebuild_observer()
+        self._event("observer", f"observer {name}", {"observer": name})
+
+
+def _ik_preview(geo, position_m, platform, initial) -> dict:
+    """Compute thread: the state's target object (mm) with the IK preview."""
+    from ..control import solve_target
+
+    ik = solve_target(geo, position_m, platform, initial if initial is not None else
+                      np.mean(geo.flat_limits(), axis=0))
+    out = {"platform": platform, "position_mm": _r(position_m * 1e3),
+           "reachable": bool(ik.success), "lengths_mm": _r(ik.lengths * 1e3),
+           "residual_mm": round(float(ik.residual) * 1e3, 3)}
+    if not ik.success:
+        out["closest_mm"] = _r(ik.position * 1e3)
+    return out
+
+
+def _default_controller(robot: Robot, device: Any, info: Any):
+    from ..control import ClosedLoop
+
+    kw = {}
+    if info is not None and getattr(info, "pulse_max_s", 0):
+        kw["pulse_max_s"] = info.pulse_max_s
+        kw["fill_max_s"] = info.fill_max_s
+    return ClosedLoop(robot, device, **kw)

@@ -1,0 +1,181 @@
+"""``softtwin serve --sim``: the digital twin behind a real pseudo-terminal, in real time.
+
+The server talks to it through :class:`softtwin.link.SerialLink` on the pty, exactly as to the
+robot's serial port (the full serial path: framing, checksums, handshake, heartbeat, ACKs,
+reconnection). :class:`SimTwin` wraps :class:`softtwin.twin.pty.PtyTwin` (the simulated robot
+and its firmware emulator on the real clock, in a thread of this process) with what the server
+and its tests need:
+
+- a stable port path (a symlink re-pointed at the new pty after a replug, as a USB serial
+  device comes back under the same name);
+- the fault switches (cable, board reset, e-stop input, sensor faults);
+- the ground truth for the recording (:meth:`SimTwin.truth`);
+- a log of the host frames the firmware received (:attr:`SimTwin.lines_in`): what reached the
+  robot, and when (``time.monotonic``).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from ..robot import Robot
+
+__all__ = ["SimTwin", "default_sim_baud"]
+
+log = logging.getLogger("softtwin.sim")
+
+
+def default_sim_baud(robot: Robot) -> int:
+    """115200 (the robot's) while one 50 Hz telemetry cycle fits in it, else 1 Mbaud."""
+    cycle_bytes = 40 + 6 * robot.n_actuators + 46 * robot.n_modules  # STA + one IMU per module
+    return 115200 if cycle_bytes * 50 * 10 < 0.9 * 115200 else 1_000_000
+
+
+class SimTwin:
+    """The twin behind a pseudo-terminal (see the module docstring).
+
+    Parameters
+    ----------
+    robot : softtwin.robot.Robot
+    seed : int
+        Sensor noise and timing seed.
+    baud : int or None
+        Emulated line speed [bit/s] (None: unlimited; default :func:`default_sim_baud`).
+    tx_buffer_bytes : int, optional
+        The emulated UART's transmit buffer. Default: the firmware's 512 bytes, or what one
+        telemetry cycle needs when that is more (9 modules: STA + 9 IMU + 9 TOF, ~900 bytes;
+        with 512 the firmware drops the last modules' IMU frames every cycle).
+    """
+
+    def __init__(self, robot: Robot, seed: int = 0, baud: int | None = -1,
+                 tx_buffer_bytes: int | None = None) -> None:
+        from ..protocol import LineAssembler
+        from ..twin.pty import PtyTwin
+
+        self.robot = robot
+        if baud == -1:
+            baud = default_sim_baud(robot)
+        if tx_buffer_bytes is None:
+            cycle = 64 + 12 * robot.n_actuators + 2 * 48 * robot.n_modules
+            tx_buffer_bytes = max(512, 256 * -(-(cycle + 56) // 256))
+        self._dir = tempfile.mkdtemp(prefix="softtwin-sim-")
+        self.port = str(Path(self._dir) / "ttySIM")
+        self.twin = PtyTwin(robot, seed, link_path=self.port,
+                            firmware_args={"baud": baud, "tx_buffer_bytes": tx_buffer_bytes})
+        self.baud = baud
+        self.lines_in: list[tuple[float, bytes]] = []  # host lines received (time, line), bounded
+        self._asm = LineAssembler(max_line=4096)
+        fw = self.twin.firmware
+        feed = fw.feed
+
+        def logged_feed(data: bytes) -> None:  # the twin's thread, under its lock
+            now = time.monotonic()
+            for line in self._asm.feed(data):
+                self.lines_in.append((now, line))
+            if len(self.lines_in) > 20000:
+                del self.lines_in[:10000]
+            feed(data)
+
+        fw.feed = logged_feed
+
+    @property
+    def sim(self):
+        return self.twin.sim
+
+    @property
+    def firmware(self):
+        return self.twin.firmware
+
+    # --- switches ----------------------------------------------------------------------------
+    def start(self) -> "SimTwin":
+        self.twin.start()
+        return self
+
+    def stop(self) -> None:
+        self.twin.stop()
+        try:
+            os.rmdir(self._dir)
+        except OSError:
+            pass
+
+    def unplug(self) -> None:
+        """Pull the cable: the host's port dies, the board is off (valves closed)."""
+        self.twin.unplug()
+        log.info("sim: cable pulled")
+
+    def replug(self) -> None:
+        """Plug the cable back: a new pty under the same path, the board boots."""
+        self.twin.replug()
+        log.info("sim: cable plugged back")
+
+    def reset_board(self, cause: str = "EXT") -> None:
+        """The board reboots (``BOOT``): every state lost, valves closed."""
+        self.twin.reset_board(cause)
+        log.info("sim: board reset (%s)", cause)
+
+    def set_estop_input(self, pressed: bool) -> None:
+        self.twin.press_estop(pressed)
+
+    def set_sensor_fault(self, sensor: str, module: int, fault: str | None) -> None:
+        self.twin.set_sensor_fault(sensor, module, fault)
+
+    def truth(self):
+        """The true pose now (``softtwin.kinematics.Pose``)."""
+        with self.twin._lock:
+            return self.twin.sim.truth()
+
+    def valve_states(self) -> str:
+        """One of ``-IV`` per actuator, as the firmware has them now."""
+        with self.twin._lock:
+            return self.twin.firmware.valve_states()
+
+    def host_verbs(self) -> list[str]:
+        """Verbs of the host lines received so far (``HELLO``, ``HB``, ``INF``, ...)."""
+        return [line.split(b" ", 1)[0].decode("ascii", "replace") for _, line in list(self.lines_in)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m softtwin.server.sim [--robot FILE] [--baud N] [--seed N]``: the twin behind a
+    pty in its own process; prints ``port: PATH`` and runs until stdin closes or SIGTERM (for
+    benchmarks: the server then talks to it with ``softtwin serve --serial PATH``)."""
+    import argparse
+    import signal
+    import sys
+
+    from ..robot import default_robot_path, load_robot
+
+    p = argparse.ArgumentParser(prog="python -m softtwin.server.sim")
+    p.add_argument("--robot", default=str(default_robot_path()))
+    p.add_argument("--baud", type=int, default=-1, help="0: unlimited; default: enough for the robot")
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args(argv)
+    twin = SimTwin(load_robot(a.robot), seed=a.seed, baud=None if a.baud == 0 else a.baud).start()
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+
+    def stdin_closed():
+        try:
+            sys.stdin.read()
+        except (ValueError, OSError):
+            pass
+        stop.set()
+
+    threading.Thread(target=stdin_closed, daemon=True).start()
+    print(f"port: {twin.port}", flush=True)
+    try:
+        stop.wait()
+    except KeyboardInterrupt:
+        pass
+    twin.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

@@ -1,0 +1,343 @@
+"""The closed loop (softtwin.control) on the digital twin's virtual clock, and its parts."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from softtwin import kinematics as kin
+from softtwin.control import ActuatorModel, ClosedLoop, FillBudget, MoveStatus, PIDLoop, solve_target
+from softtwin.move import SimSession
+from softtwin.twin.plant import ActuatorParams, Plant, Valve
+
+MM = 1e-3
+
+
+def reachable_targets(robot, seed, n, platform=None):
+    """Targets (3,) [m] that the robot can reach: FK of uniform random lengths inside the limits."""
+    geo = kin.Geometry.of(robot)
+    lo, hi = geo.flat_limits()
+    rng = np.random.default_rng(seed)
+    k = geo.n_modules if platform is None else platform - 1
+    return [kin.fk_lengths(geo, rng.uniform(lo, hi)).platform(k) for _ in range(n)]
+
+
+def run_until_valves_open(session, max_s=2.0):
+    """Advance until the firmware has a valve open (a pulse in flight)."""
+    end = session.now + max_s
+    while session.now < end:
+        session.device.advance(0.01)
+        session.loop.update(session.now, session.feed.estimate(session.now))
+        if any(c != "-" for c in session.device.firmware.valve_states()):
+            return True
+    return False
+
+
+@pytest.fixture(scope="module")
+def robot():
+    from softtwin.robot import default_robot_path, load_robot
+
+    return load_robot(default_robot_path())
+
+
+# --------------------------------------------------------------------------- on the twin
+
+
+def test_seeded_reachable_targets_are_reached_within_3_mm_of_the_true_position(robot):
+    s = SimSession(robot, seed=3)
+    for target in reachable_targets(robot, 11, 3):
+        r = s.move(target)
+        assert r.reached, r.status
+        assert r.true_error_m <= 3 * MM
+        assert r.observed_error_m <= 3 * MM
+        assert r.time_s < 10.0
+    # an intermediate platform too: module 1's upper platform (its actuators alone move)
+    (target,) = reachable_targets(robot, 12, 1, platform=1)
+    n_events = len(s.sim.valve_log)
+    r = s.move(target, platform=1)
+    assert r.reached and r.true_error_m <= 3 * MM
+    assert all(e.actuator < 3 for e in s.sim.valve_log[n_events:])  # module 2 was not commanded
+
+
+def test_the_model_loop_needs_fewer_pulses_and_less_time_than_the_pid(robot):
+    target = reachable_targets(robot, 21, 1)[0]
+    model = SimSession(robot, seed=4).move(target)
+    pid = SimSession(robot, seed=4, controller="pid").move(target)
+    assert model.reached
+    assert model.pulses <= pid.pulses
+    assert model.time_s <= pid.time_s or not pid.reached
+
+
+def test_an_unreachable_target_is_refused_with_the_closest_reachable_point(robot):
+    s = SimSession(robot, seed=0, preroll_s=1.0)
+    n_valve_events = len(s.sim.valve_log)
+    res = s.loop.start(np.array([0.0, 0.0, 0.300]), None, s.now, s.feed.estimate(s.now))
+    assert not res.ok
+    assert res.reason.startswith("unreachable: the closest reachable point is (")
+    geo = kin.Geometry.of(robot)
+    lo, hi = geo.flat_limits()
+    assert np.all(res.ik.lengths >= lo - 1e-12) and np.all(res.ik.lengths <= hi + 1e-12)
+    assert res.ik.position[2] < 0.300 and res.ik.residual > 0.1
+    assert np.allclose(kin.fk_lengths(geo, res.ik.lengths).p_tip, res.ik.position, atol=1e-9)
+    assert len(s.sim.valve_log) == n_valve_events  # nothing moved
+    assert s.loop.status().mode == "idle"
+
+
+def test_a_target_within_tolerance_of_the_workspace_is_accepted(robot):
+    s = SimSession(robot, seed=0, preroll_s=1.0)
+    geo = kin.Geometry.of(robot)
+    lo, hi = geo.flat_limits()
+    top = kin.fk_lengths(geo, hi).p_tip  # every actuator at its maximum: the highest point
+    res = s.loop.start(top + np.array([0.0, 0.0, 0.5 * MM]), None, s.now, s.feed.estimate(s.now))
+    assert res.ok
+    s.loop.stop()
+
+
+def test_no_length_leaves_the_limits_on_a_random_sequence_of_moves(robot):
+    geo = kin.Geometry.of(robot)
+    lo, hi = geo.flat_limits()
+    s = SimSession(robot, seed=7)
+    sent = []
+    device = s.device
+    real_inflate, real_vent = device.inflate, device.vent
+    device.inflate = lambda m, a, d: sent.append(("INF", m, a, d)) or real_inflate(m, a, d)
+    device.vent = lambda m, a, d: sent.append(("VNT", m, a, d)) or real_vent(m, a, d)
+    corner = np.array([lo[0], hi[1], lo[2], hi[3], hi[4], lo[5]])  # a target at the limits
+    targets = reachable_targets(robot, 9, 1) + [kin.fk_lengths(geo, corner).p_tip] + reachable_targets(robot, 10, 1)
+    for target in targets:
+        inside = s.sim.lengths() >= lo
+        r = s.move(target)
+        assert r.status is not None
+        assert r.max_length_m <= hi.max()
+        if inside.all():
+            assert r.min_length_m >= lo.min()
+    assert [e for e in s.sim.limit_log if e.kind in ("over_max", "burst")] == []
+    assert sent and all(0 < d <= 2.0 for *_, d in sent)
+    assert s.device.counters.naks == 0
+
+
+def test_stop_closes_every_valve(robot):
+    s = SimSession(robot, seed=1, preroll_s=1.0)
+    (target,) = reachable_targets(robot, 31, 1)
+    assert s.loop.start(target, None, s.now, s.feed.estimate(s.now)).ok
+    assert run_until_valves_open(s)
+    status = s.loop.stop()
+    assert status.mode == "stopped"
+    s.device.advance(0.1)
+    assert s.device.firmware.valve_states() == "-" * robot.n_actuators
+    assert np.all(s.sim.valves == 0)
+    assert s.loop.update(s.now, s.feed.estimate(s.now)).mode == "stopped"  # and stays stopped
+
+
+def test_an_invalid_sensor_stops_inflation(robot):
+    s = SimSession(robot, seed=2, preroll_s=1.0)
+    (target,) = reachable_targets(robot, 41, 1)
+    assert s.loop.start(target, None, s.now, s.feed.estimate(s.now)).ok
+    assert run_until_valves_open(s)
+    s.sim.set_sensor_fault("tof", 1, "no_sensor")
+    t_fault = s.now
+    status = s.run_for(1.0)
+    assert status.mode == "failed" and status.reason.startswith("sensor invalid")
+    assert s.device.firmware.valve_states() == "-" * robot.n_actuators
+    late = [e for e in s.sim.valve_log if e.t_s > t_fault + 0.2 and e.state == Valve.INFLATE]
+    assert late == []
+    # a new move is refused while the sensor is invalid
+    assert not s.loop.start(target, None, s.now, s.feed.estimate(s.now)).ok
+
+
+def test_a_tof_reading_zero_never_inflates_beyond_the_model(robot):
+    geo = kin.Geometry.of(robot)
+    lo, hi = geo.flat_limits()
+    s = SimSession(robot, seed=5, preroll_s=1.0)
+    (target,) = reachable_targets(robot, 51, 1)
+    assert s.loop.start(target, None, s.now, s.feed.estimate(s.now)).ok
+    s.sim.set_sensor_fault("tof", 2, "zero")  # module 2's TOF now reads 0 mm: "far too short"
+    status = s.run_for(4.0)
+    assert status.mode == "failed" and status.reason.startswith("sensor")
+    assert s.device.firmware.valve_states() == "-" * robot.n_actuators
+    assert np.all(s.sim.lengths() <= hi)
+    assert [e for e in s.sim.limit_log if e.kind == "over_max"] == []
+
+
+def test_a_low_reading_cannot_buy_more_inflation_than_the_model_allows(robot):
+    """A plausible but biased low observation (b < 0) does not raise the safety bound."""
+    geo = kin.Geometry.of(robot)
+    lo, hi = geo.flat_limits()
+    s = SimSession(robot, seed=6, preroll_s=1.0)
+    s.loop.bias = s.loop.bias - 3 * MM  # as if every actuator read 3 mm short
+    top = kin.fk_lengths(geo, hi - 0.3 * MM).p_tip
+    r = s.move(top)
+    assert r.max_length_m <= hi.max()
+    assert [e for e in s.sim.limit_log if e.kind == "over_max"] == []
+
+
+def test_a_time_out_is_reported_and_closes_the_valves(robot):
+    s = SimSession(robot, seed=1, preroll_s=1.0, loop_args={"timeout_s": 0.3})
+    (target,) = reachable_targets(robot, 61, 1)
+    r = s.move(target)
+    assert not r.reached
+    assert r.status.mode == "timeout" and "0.3 s" in r.status.reason
+    assert 0.3 <= r.time_s < 0.5
+    assert s.device.firmware.valve_states() == "-" * robot.n_actuators
+
+
+def test_the_iteration_cap_is_reported_as_a_time_out(robot):
+    s = SimSession(robot, seed=1, preroll_s=1.0, loop_args={"max_iterations": 1, "tolerance_m": 0.3 * MM})
+    (target,) = reachable_targets(robot, 62, 1)
+    r = s.move(target)
+    assert r.status.mode == "timeout" and r.status.reason.startswith("iteration cap (1)")
+    assert r.status.iterations == 1
+
+
+def test_the_fill_budget_stops_the_move_before_the_firmware_refuses(robot):
+    s = SimSession(robot, seed=1, preroll_s=1.0, device_args={"firmware_args": {"fill_max_ms": 400}})
+    assert s.loop.budget.fill_max_s == pytest.approx(0.4)
+    geo = kin.Geometry.of(robot)
+    lo, hi = geo.flat_limits()
+    r = s.move(kin.fk_lengths(geo, hi - 1 * MM).p_tip)  # needs more than 0.4 s of inflation
+    assert not r.reached
+    assert r.status.mode == "failed" and r.status.reason.startswith("fill limit")
+    assert s.device.counters.naks == 0  # never ran into the firmware's limit
+    assert max(s.device.firmware.fills_ms()) <= 400 - 100 + 1
+
+
+# --------------------------------------------------------------------------- parts
+
+
+def test_the_actuator_model_follows_the_plant_for_the_pulses_it_commands():
+    p = ActuatorParams()
+    model = ActuatorModel([p, p])
+    model.reset(0.0, [p.rest_length_m, p.rest_length_m])
+    plant = Plant([p, p])
+    # (time, commands to the model, valves of the plant from then on)
+    events = [
+        (0.10, [(0, Valve.INFLATE, 0.40), (1, Valve.INFLATE, 0.80)], [1, 1]),
+        (0.50, [], [0, 1]),
+        (0.90, [], [0, 0]),
+        (1.00, [(1, Valve.VENT, 0.50)], [0, -1]),
+        (1.50, [], [0, 0]),
+        (4.00, [], [0, 0]),
+    ]
+    v = [0, 0]
+    for t, commands, v_next in events:
+        plant.step(v, t - plant.t_s)
+        model.advance_to(t)
+        np.testing.assert_allclose(model.lengths(), plant.lengths_m, atol=1e-9)
+        for j, valve, duration in commands:
+            model.command(j, valve, t, duration)
+        v = v_next
+    assert model.busy_until() == pytest.approx(1.50 + p.dead_time_s)
+    assert model.lengths()[0] > p.rest_length_m + 5 * MM  # it holds its air
+
+
+def test_durations_for_gives_the_wanted_change_at_the_aim_time():
+    p = ActuatorParams()
+    model = ActuatorModel([p] * 3)
+    model.reset(0.0, [0.050, 0.055, 0.060])
+    valve = np.array([Valve.INFLATE, Valve.VENT, Valve.INFLATE])
+    effect = np.array([4 * MM, -3 * MM, 0.5 * MM])
+    T, sim = model.durations_for(valve, effect, 1.0, 2.0)
+    assert np.all(T > 0) and np.all(T < 2.0)
+    np.testing.assert_allclose(sim["aim"] - sim["free_aim"], effect, atol=0.02 * MM)
+
+
+def test_the_fill_budget_mirrors_the_firmware_counter():
+    b = FillBudget(2, fill_max_s=6.0)
+    b.add(0, Valve.INFLATE, 1.0)
+    b.add(0, Valve.VENT, 1.75)  # -1/3.5 ms per ms of venting
+    b.add(1, Valve.VENT, 1.0)  # never below 0
+    np.testing.assert_allclose(b.fill_s, [0.5, 0.0])
+    np.testing.assert_allclose(b.room_s(), [5.5, 6.0])
+    b.sync([0.2, 0.7])  # the firmware's own figures win when higher
+    np.testing.assert_allclose(b.fill_s, [0.5, 0.7])
+
+
+def test_solve_target_finds_the_nearest_solution_first(robot):
+    geo = kin.Geometry.of(robot)
+    lo, hi = geo.flat_limits()
+    here = (lo + hi) / 2
+    target = kin.fk_lengths(geo, here + 0.5 * MM).p_tip
+    ik = solve_target(geo, target, None, here)
+    assert ik.success and np.max(np.abs(ik.lengths - here)) < 2 * MM
+
+
+class _Recorder:
+    """A device that records commands and accepts them all."""
+
+    def __init__(self):
+        self.calls = []
+
+    def _ok(self, *call):
+        from softtwin.link import CommandResult
+
+        self.calls.append(call)
+        return CommandResult(True)
+
+    def inflate(self, m, a, d):
+        return self._ok("INF", m, a, d)
+
+    def vent(self, m, a, d):
+        return self._ok("VNT", m, a, d)
+
+    def close_all(self):
+        return self._ok("CLOSE")
+
+
+def _still_estimate(robot, lengths, t=0.0, valid=True):
+    from softtwin.observers import Estimate
+
+    geo = kin.Geometry.of(robot)
+    pose = kin.fk_lengths(geo, np.asarray(lengths, float))
+    M = geo.n_modules
+    return Estimate(t, pose, np.zeros(M), np.zeros(M), np.zeros(M), valid)
+
+
+def test_start_refuses_an_invalid_estimate_and_a_bad_platform(robot):
+    dev = _Recorder()
+    loop = ClosedLoop(robot, dev)
+    mid = np.full(robot.n_actuators, 0.053)
+    target = kin.fk_lengths(kin.Geometry.of(robot), mid).p_tip
+    assert loop.start(target, None, 0.0, _still_estimate(robot, mid, valid=False)).reason.startswith("sensor invalid")
+    assert loop.start(target, 3, 0.0, _still_estimate(robot, mid)).reason.startswith("platform 3 outside 1..2")
+    assert loop.start([0.0, float("nan"), 0.1], None, 0.0, _still_estimate(robot, mid)).ok is False
+    short = mid.copy()
+    short[2] = 0.0
+    assert loop.start(target, None, 0.0, _still_estimate(robot, short)).reason.startswith("sensor implausible")
+    assert dev.calls == []
+
+
+def test_an_invalid_estimate_during_a_move_closes_the_valves_and_fails(robot):
+    dev = _Recorder()
+    loop = ClosedLoop(robot, dev)
+    start = np.full(robot.n_actuators, 0.050)
+    goal = start + np.array([4, 2, 0, 1, 3, 2]) * MM
+    target = kin.fk_lengths(kin.Geometry.of(robot), goal).p_tip
+    assert loop.start(target, None, 0.0, _still_estimate(robot, start)).ok
+    t = 0.0
+    while not any(c[0] == "INF" for c in dev.calls):
+        t += 0.02
+        loop.update(t, _still_estimate(robot, start, t))
+    st = loop.update(t + 0.02, _still_estimate(robot, start, t + 0.02, valid=False))
+    assert isinstance(st, MoveStatus) and st.mode == "failed" and st.done
+    assert dev.calls[-1] == ("CLOSE",)
+    n = len(dev.calls)
+    loop.update(t + 0.1, _still_estimate(robot, start, t + 0.1))
+    assert len(dev.calls) == n  # nothing more after the failure
+
+
+def test_the_pid_baseline_has_the_same_interface(robot):
+    dev = _Recorder()
+    loop = PIDLoop(robot, dev)
+    start = np.full(robot.n_actuators, 0.050)
+    target = kin.fk_lengths(kin.Geometry.of(robot), start + 3 * MM).p_tip
+    assert loop.start(target, None, 0.0, _still_estimate(robot, start)).ok
+    t = 0.0
+    for _ in range(100):
+        t += 0.02
+        st = loop.update(t, _still_estimate(robot, start, t))
+    assert st.mode == "moving" and st.pulses > 0
+    assert all(c[0] == "INF" for c in dev.calls)
+    assert loop.stop().mode == "stopped" and dev.calls[-1] == ("CLOSE",)
