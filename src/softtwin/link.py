@@ -511,7 +511,85 @@ class _LinkBase:
         return self._stop.wait(max(0.0, seconds))
 
 
-class SerialLink(_LinkBase):
+class DeviceCommands:
+    """The commands of a robot device, in SI, checked against the handshake's limits before
+    anything is sent: shared by :class:`SerialLink` and the twin's ``VirtualDevice``, so that
+    the controller and the server drive either the same way. A subclass provides ``info``
+    (the handshake's :class:`LinkInfo`, None before it) and ``_command(build, verb, timeout_s)``.
+    """
+
+    def inflate(self, module: int, actuator: int, duration_s: float,
+                timeout_s: float | None = None) -> CommandResult:
+        """Open the inflate valve of one actuator for ``duration_s``.
+
+        Parameters
+        ----------
+        module : int
+            1-based module index.
+        actuator : int
+            0-based actuator index within the module.
+        duration_s : float [s]
+            Pulse length, rounded to the nearest ms; 0.001 .. ``info.pulse_max_s``.
+        timeout_s : float [s], optional
+            Wait for the answer (default ``command_timeout_s``).
+
+        Returns
+        -------
+        CommandResult
+            A pulse outside the limits is refused locally (reason ``RANGE``, nothing sent).
+        """
+        return self._pulse(p.InfFrame, module, actuator, duration_s, timeout_s)
+
+    def vent(self, module: int, actuator: int, duration_s: float,
+             timeout_s: float | None = None) -> CommandResult:
+        """Open the vent valve of one actuator for ``duration_s`` [s] (see :meth:`inflate`)."""
+        return self._pulse(p.VntFrame, module, actuator, duration_s, timeout_s)
+
+    def close_all(self, timeout_s: float | None = None) -> CommandResult:
+        """Close every valve now (hold the air): ``CLOSE``."""
+        return self._command(lambda s: p.CloseFrame(s).encode(), "CLOSE", timeout_s)
+
+    def estop(self, timeout_s: float | None = None) -> CommandResult:
+        """Emergency stop: vent everything for pulse_max and latch fault ESTOP: ``ESTOP``."""
+        return self._command(lambda s: p.EstopFrame(s).encode(), "ESTOP", timeout_s)
+
+    def reset_faults(self, timeout_s: float | None = None) -> CommandResult:
+        """Clear latched faults whose cause is gone: ``RESET``."""
+        return self._command(lambda s: p.ResetFrame(s).encode(), "RESET", timeout_s)
+
+    def set_rate(self, hz: int, timeout_s: float | None = None) -> CommandResult:
+        """Telemetry rate of STA and IMU frames [Hz], 1..100: ``RATE``."""
+        if isinstance(hz, bool) or not isinstance(hz, int):
+            raise TypeError(f"set_rate: hz {hz!r} must be an int [Hz]")
+        if not p.RATE_MIN_HZ <= hz <= p.RATE_MAX_HZ:
+            return CommandResult(False, p.RANGE, detail=f"rate {hz} Hz outside "
+                                 f"{p.RATE_MIN_HZ}..{p.RATE_MAX_HZ}")
+        result = self._command(lambda s: p.RateFrame(s, hz).encode(), "RATE", timeout_s)
+        if result.ok:
+            self._rate_set(hz)
+        return result
+
+    def _rate_set(self, hz: int) -> None:
+        """Called after the firmware accepted a new telemetry rate."""
+
+    def _pulse(self, cls, module: int, actuator: int, duration_s: float,
+               timeout_s: float | None) -> CommandResult:
+        for name, v in (("module", module), ("actuator", actuator)):
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise TypeError(f"{cls.VERB}: {name} {v!r} must be an int")
+        if not isinstance(duration_s, (int, float)) or not math.isfinite(duration_s):
+            raise ValueError(f"{cls.VERB}: duration_s {duration_s!r} is not a finite number [s]")
+        ms = int(round(duration_s * 1000.0))
+        info = self.info
+        if info is None:
+            return CommandResult(False, REASON_NOT_READY, detail="no handshake yet")
+        why = info.limits.check_pulse(module, actuator, ms)
+        if why:
+            return CommandResult(False, p.RANGE, detail=f"not sent: {why}")
+        return self._command(lambda s: cls(s, module, actuator, ms).encode(), cls.VERB, timeout_s)
+
+
+class SerialLink(_LinkBase, DeviceCommands):
     """Framed, checked, acknowledged serial link to the firmware (protocol v1).
 
     Parameters
@@ -673,74 +751,9 @@ class SerialLink(_LinkBase):
         self._fail_pending(REASON_CLOSED, "the link was closed")
         self._set_state(CLOSED)
 
-    def inflate(self, module: int, actuator: int, duration_s: float,
-                timeout_s: float | None = None) -> CommandResult:
-        """Open the inflate valve of one actuator for ``duration_s``.
-
-        Parameters
-        ----------
-        module : int
-            1-based module index.
-        actuator : int
-            0-based actuator index within the module.
-        duration_s : float [s]
-            Pulse length, rounded to the nearest ms; 0.001 .. ``info.pulse_max_s``.
-        timeout_s : float [s], optional
-            Wait for the answer (default ``command_timeout_s``).
-
-        Returns
-        -------
-        CommandResult
-            A pulse outside the limits is refused locally (reason ``RANGE``, nothing sent).
-        """
-        return self._pulse(p.InfFrame, module, actuator, duration_s, timeout_s)
-
-    def vent(self, module: int, actuator: int, duration_s: float,
-             timeout_s: float | None = None) -> CommandResult:
-        """Open the vent valve of one actuator for ``duration_s`` [s] (see :meth:`inflate`)."""
-        return self._pulse(p.VntFrame, module, actuator, duration_s, timeout_s)
-
-    def close_all(self, timeout_s: float | None = None) -> CommandResult:
-        """Close every valve now (hold the air): ``CLOSE``."""
-        return self._command(lambda s: p.CloseFrame(s).encode(), "CLOSE", timeout_s)
-
-    def estop(self, timeout_s: float | None = None) -> CommandResult:
-        """Emergency stop: vent everything for pulse_max and latch fault ESTOP: ``ESTOP``."""
-        return self._command(lambda s: p.EstopFrame(s).encode(), "ESTOP", timeout_s)
-
-    def reset_faults(self, timeout_s: float | None = None) -> CommandResult:
-        """Clear latched faults whose cause is gone: ``RESET``."""
-        return self._command(lambda s: p.ResetFrame(s).encode(), "RESET", timeout_s)
-
-    def set_rate(self, hz: int, timeout_s: float | None = None) -> CommandResult:
-        """Telemetry rate of STA and IMU frames [Hz], 1..100: ``RATE``."""
-        if isinstance(hz, bool) or not isinstance(hz, int):
-            raise TypeError(f"set_rate: hz {hz!r} must be an int [Hz]")
-        if not p.RATE_MIN_HZ <= hz <= p.RATE_MAX_HZ:
-            return CommandResult(False, p.RANGE, detail=f"rate {hz} Hz outside "
-                                 f"{p.RATE_MIN_HZ}..{p.RATE_MAX_HZ}")
-        result = self._command(lambda s: p.RateFrame(s, hz).encode(), "RATE", timeout_s)
-        if result.ok:
-            with self._lock:
-                self._rate_hz = hz
-        return result
-
-    # ----------------------------------------------------------------- commands
-    def _pulse(self, cls, module: int, actuator: int, duration_s: float,
-               timeout_s: float | None) -> CommandResult:
-        for name, v in (("module", module), ("actuator", actuator)):
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise TypeError(f"{cls.VERB}: {name} {v!r} must be an int")
-        if not isinstance(duration_s, (int, float)) or not math.isfinite(duration_s):
-            raise ValueError(f"{cls.VERB}: duration_s {duration_s!r} is not a finite number [s]")
-        ms = int(round(duration_s * 1000.0))
-        info = self.info
-        if info is None:
-            return CommandResult(False, REASON_NOT_READY, detail="no handshake yet")
-        why = info.limits.check_pulse(module, actuator, ms)
-        if why:
-            return CommandResult(False, p.RANGE, detail=f"not sent: {why}")
-        return self._command(lambda s: cls(s, module, actuator, ms).encode(), cls.VERB, timeout_s)
+    def _rate_set(self, hz: int) -> None:
+        with self._lock:
+            self._rate_hz = hz
 
     def _command(self, build: Callable[[int], bytes], verb: str,
                  timeout_s: float | None) -> CommandResult:

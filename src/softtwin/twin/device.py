@@ -36,7 +36,7 @@ from typing import Callable
 import numpy as np
 
 from .. import protocol as p
-from ..link import (CLOSED, CONNECTING, LOST, READY, REASON_CLOSED, REASON_LINK_LOST,
+from ..link import (CLOSED, DeviceCommands, CONNECTING, LOST, READY, REASON_CLOSED, REASON_LINK_LOST,
                     REASON_NOT_READY, REASON_TIMEOUT, CommandResult, ImuSample, LinkCounters,
                     LinkError, LinkInfo, Sample, StatusSample, TelemetryQueue, TimeUnwrapper,
                     TofSample)
@@ -119,7 +119,7 @@ class _Pending:
         self.result: CommandResult | None = None
 
 
-class VirtualDevice:
+class VirtualDevice(DeviceCommands):
     """A simulated robot + its firmware on virtual time, used like a ``SerialLink``.
 
     Parameters
@@ -299,51 +299,6 @@ class VirtualDevice:
         return self.telemetry.get(0.0)
 
     # ------------------------------------------------------------------ commands
-    def inflate(self, module: int, actuator: int, duration_s: float,
-                timeout_s: float | None = None) -> CommandResult:
-        """Open the inflate valve of one actuator for ``duration_s`` [s] (``INF``)."""
-        return self._pulse(p.InfFrame, module, actuator, duration_s, timeout_s)
-
-    def vent(self, module: int, actuator: int, duration_s: float,
-             timeout_s: float | None = None) -> CommandResult:
-        """Open the vent valve of one actuator for ``duration_s`` [s] (``VNT``)."""
-        return self._pulse(p.VntFrame, module, actuator, duration_s, timeout_s)
-
-    def close_all(self, timeout_s: float | None = None) -> CommandResult:
-        """Close every valve now (``CLOSE``)."""
-        return self._command(lambda s: p.CloseFrame(s).encode(), "CLOSE", timeout_s)
-
-    def estop(self, timeout_s: float | None = None) -> CommandResult:
-        """Emergency stop (``ESTOP``)."""
-        return self._command(lambda s: p.EstopFrame(s).encode(), "ESTOP", timeout_s)
-
-    def reset_faults(self, timeout_s: float | None = None) -> CommandResult:
-        """Clear latched faults whose cause is gone (``RESET``)."""
-        return self._command(lambda s: p.ResetFrame(s).encode(), "RESET", timeout_s)
-
-    def set_rate(self, hz: int, timeout_s: float | None = None) -> CommandResult:
-        """Telemetry rate of STA and IMU frames [Hz], 1..100 (``RATE``)."""
-        if isinstance(hz, bool) or not isinstance(hz, int):
-            raise TypeError(f"set_rate: hz {hz!r} must be an int [Hz]")
-        if not p.RATE_MIN_HZ <= hz <= p.RATE_MAX_HZ:
-            return CommandResult(False, p.RANGE,
-                                 detail=f"rate {hz} Hz outside {p.RATE_MIN_HZ}..{p.RATE_MAX_HZ}")
-        return self._command(lambda s: p.RateFrame(s, hz).encode(), "RATE", timeout_s)
-
-    def _pulse(self, cls, module, actuator, duration_s, timeout_s) -> CommandResult:
-        for name, v in (("module", module), ("actuator", actuator)):
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise TypeError(f"{cls.VERB}: {name} {v!r} must be an int")
-        if not isinstance(duration_s, (int, float)) or not math.isfinite(duration_s):
-            raise ValueError(f"{cls.VERB}: duration_s {duration_s!r} is not a finite number [s]")
-        ms = int(round(duration_s * 1000.0))
-        if self._info is None:
-            return CommandResult(False, REASON_NOT_READY, detail="no handshake yet")
-        why = self._info.limits.check_pulse(module, actuator, ms)
-        if why:
-            return CommandResult(False, p.RANGE, detail=f"not sent: {why}")
-        return self._command(lambda s: cls(s, module, actuator, ms).encode(), cls.VERB, timeout_s)
-
     def _command(self, build, verb: str, timeout_s: float | None) -> CommandResult:
         timeout_s = self.command_timeout_s if timeout_s is None else timeout_s
         if self._closed:
