@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import math
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
@@ -341,3 +338,34 @@ def test_the_pid_baseline_has_the_same_interface(robot):
     assert st.mode == "moving" and st.pulses > 0
     assert all(c[0] == "INF" for c in dev.calls)
     assert loop.stop().mode == "stopped" and dev.calls[-1] == ("CLOSE",)
+
+
+def test_an_opening_longer_than_the_firmware_pulse_is_chained(robot):
+    dev = _Recorder()
+    loop = ClosedLoop(robot, dev, pulse_max_s=2.0)
+    geo = kin.Geometry.of(robot)
+    start = np.full(robot.n_actuators, 0.058)
+    goal = np.array([0.050, 0.058, 0.058, 0.058, 0.058, 0.058])  # a long vent of actuator 1.0
+    target = kin.fk_lengths(geo, goal).platform(0)
+    assert loop.start(target, 1, 0.0, _still_estimate(robot, start)).ok
+    t, sent_at = 0.0, []
+    while t < 8.0 and len(sent_at) < 2:
+        t += 0.01
+        loop.update(t, _still_estimate(robot, start, t))
+        n = len([c for c in dev.calls if c[:3] == ("VNT", 1, 0)])
+        if n > len(sent_at):
+            sent_at.append(t)
+    vents = [c for c in dev.calls if c[:3] == ("VNT", 1, 0)]
+    assert len(vents) == 2 and vents[0][3] == pytest.approx(2.0)
+    assert sent_at[1] - sent_at[0] == pytest.approx(2.0 - ClosedLoop.CHAIN_LEAD_S, abs=0.011)  # before the first ends
+    assert loop.status().mode == "moving"
+
+
+def test_hold_keeps_a_reached_move_within_the_tolerance(robot):
+    s = SimSession(robot, seed=8, preroll_s=1.0, loop_args={"hold": True})
+    (target,) = reachable_targets(robot, 71, 1)
+    r = s.move(target)
+    assert r.reached
+    status = s.run_for(5.0)
+    assert status.mode in ("reached", "moving")
+    assert s.true_error(target, None) <= 3 * MM

@@ -496,7 +496,8 @@ class ClosedLoop:
         Averaging window of the residual r = l_obs - L_model.
     aim_horizon_s : float [s]
         The feed-forward targets the length this long after a pulse's end (creep included):
-        about when the loop looks again (``lag_s + window_s``); ``inf``: the settled length.
+        when the loop looks again (``lag_s + window_s``) plus about half the creep time
+        constant, so the creep still to come after "reached" is small; ``inf``: settled.
     obs_sigma_m : float [m]
         Standard deviation of one window's mean residual (TOF noise through the filter: about
         1 mm on PETER for a 0.4 s window; scaled by sqrt(0.4 s / window)).
@@ -505,7 +506,7 @@ class ClosedLoop:
         measured (process noise of the mismatch filter).
     gain_sigma_unknown : float
         The same before it has been measured (the spread of real actuators: strokes +-10 %,
-        time constants +-20 %).
+        fill time constants +-30 %).
     drift_sigma_m : float [m / sqrt(s)]
         Slow drift of the mismatch (process noise per sqrt(second)).
     rest_band_m : float [m]
@@ -515,8 +516,7 @@ class ClosedLoop:
     floor_margin_m : float [m]
         The IK first looks for lengths at least this far above each actuator's vent floor
         (the first-cycle set keeps a stretched actuator from venting back to rest; near the
-        floor a vent approaches it ever more slowly), then, if that cannot reach the target,
-        down to length_min.
+        floor a vent approaches it ever more slowly), then 0.3 mm above it, never below.
     deadband_m : float [m]
         Length changes below it are not commanded.
     min_pulse_s : float [s]
@@ -700,7 +700,8 @@ class ClosedLoop:
         self.n_free = self.geo.offsets[min(self.k + 1, M)]
         self.t0 = float(now_s)
         self._idle_reset()
-        if self.bias_t >= self.model.busy_until() + self.lag_s - 1e-9 and self._still(now_s):
+        observed = math.isfinite(self.bias_t) and self.bias_t >= self.model.busy_until() + self.lag_s - 1e-9
+        if observed and self._still(now_s):
             self._plan(now_s)  # observed since the last motion: plan now (the model carries the creep)
         else:
             self._begin_settle(max(now_s, self.model.busy_until() + self.lag_s))

@@ -1234,7 +1234,7 @@ class RobotService:
             return None
         ctl = self.controller
         ctl.tolerance_m = tol_m
-        ctl.margin_m = min(1e-3, tol_m / 3)
+        ctl.margin_m = tol_m / 2  # the controller's own default: reached means observed <= tol / 2
         ctl.timeout_s = self.config.move_timeout_s
         return ctl.start(target_m, platform, time.monotonic(), est)
 
@@ -1490,7 +1490,7 @@ def _ik_preview(geo, position_m, platform, initial) -> dict:
 def _default_controller(robot: Robot, device: Any, info: Any):
     from ..control import ClosedLoop
 
-    kw = {}
+    kw = {"clock": time.monotonic}  # commands stamped when they are really sent
     if info is not None and getattr(info, "pulse_max_s", 0):
         kw["pulse_max_s"] = info.pulse_max_s
         kw["fill_max_s"] = info.fill_max_s
