@@ -22,7 +22,7 @@ __all__ = ["ServerThread", "WsClient", "reachable_tip_mm", "FAR", "NEAR", "lines
            "start_move", "wait_for", "figure", "ensure_idle", "actuation_after"]
 
 FAR = [55, 50, 52, 50, 56, 51]  # actuator lengths [mm] of a target a few seconds away
-FAR_TARGETS = [FAR, [50, 55, 50, 56, 50, 52], [52, 51, 56, 50, 51, 55], [56, 52, 50, 54, 50, 56]]
+FAR_TARGETS = [FAR, [50, 55, 50, 56, 50, 52], [52, 51, 56, 50, 51, 55], [57, 53, 50, 52, 57, 50]]
 NEAR = [50, 52, 49, 51, 50, 50]
 ACTUATION = {"INF", "VNT"}
 
@@ -72,6 +72,8 @@ def far_lengths(srv: ServerThread) -> list:
 def start_move(op: WsClient, srv: ServerThread, lengths_mm=None, heartbeat_s: float | None = 0.1, **kw):
     """Wait for a valid state, start the operator's heartbeats, start a move; returns the target."""
     op.state(lambda s: s["valid"] and s["mode"] in ("idle", "stopped"), timeout=8)
+    n = srv.service.robot.n_actuators
+    wait_for(lambda: srv.twin.valve_states() == "-" * n, 3)  # an e-stop's venting is over
     if lengths_mm is None:
         lengths_mm = far_lengths(srv)
     target = reachable_tip_mm(srv.service.robot, lengths_mm)
@@ -112,9 +114,10 @@ def ensure_idle(srv: ServerThread, op: WsClient | None = None) -> None:
 import pytest  # noqa: E402
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def fault_server():
-    """One in-process ``softtwin serve --sim`` (twin behind a pty) per test module."""
+    """A fresh in-process ``softtwin serve --sim`` (twin behind a pty) per test: a fault test
+    must start from a robot at rest, not from what the previous test left."""
     srv = ServerThread(["--no-record"]).start()
     yield srv
     srv.stop()
