@@ -58,6 +58,7 @@ def test_to_dict_round_trips():
         (("[[modules]]", "[actuator]\nstroke = 3\n[[modules]]"), r"actuator.stroke: unknown key"),
         (("[[modules]]", "[sensors]\ntof_sigma_rel = true\n[[modules]]"), r"sensors.tof_sigma_rel: must be a number"),
         (("[[modules]]", "[actuator]\ntau_in_s = -1.0\n[[modules]]"), r"bad.toml: actuator.tau_in_s: must be > 0"),
+        (("length_max_mm = 60.0", "length_max_mm = 5960.0"), r"modules\[0\].length_max_mm: must be below the actuators' burst length \(actuator.burst_length_mm = 90.0\)"),
         (("[[modules]]", "[[modules]"), r"bad.toml: not valid TOML"),
     ],
 )

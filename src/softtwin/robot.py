@@ -251,6 +251,13 @@ def robot_from_dict(data: Mapping[str, Any], source: str = "<robot>") -> Robot:
             _check_table(table_name, params[table_name])
         except ValueError as exc:
             raise RobotError(f"{source}: {exc}") from None
+    burst = params.get("actuator", {}).get("burst_length_mm", parameter_tables()["actuator"]["burst_length_mm"])
+    for i, m in enumerate(parsed):
+        if m.length_max / MM >= burst:
+            raise RobotError(
+                f"{source}: modules[{i}].length_max_mm: must be below the actuators' burst length "
+                f"(actuator.burst_length_mm = {burst}), got {m.length_max / MM}"
+            )
     return Robot(name.strip(), parsed, tool * MM, params, source)
 
 

@@ -266,12 +266,20 @@ export class DomUI {
     this.geometrySig = sig;
     const focused = document.activeElement as HTMLInputElement | null;
     const keep = focused?.dataset?.key ? `${focused.dataset.module}:${focused.dataset.key}` : '';
+    // what the user is typing lives only in the focused field until its 'change': carry it over
+    const typing = keep ? focused!.value : '';
     const rows = PARAMS.map((p) => `<tr><th>${p.label}</th>${d.modules.map((m, i) =>
       `<td><input type="number" data-module="${i}" data-key="${p.key}" step="${p.step}" min="${p.min}" value="${m[p.key]}" aria-label="module ${i + 1} ${p.label}"></td>`).join('')}</tr>`).join('');
     const head = `<tr><th>${esc(d.name)}: ${d.modules.length} module${d.modules.length > 1 ? 's' : ''}</th>${d.modules.map((_, i) =>
       `<th>module ${i + 1} ${d.modules.length > 1 ? `<button data-remove="${i}" title="remove module ${i + 1}">x</button>` : ''}</th>`).join('')}</tr>`;
     $(this.root, '#g-table').innerHTML = `<table>${head}${rows}</table>`;
-    if (keep) (this.root.querySelector(`[data-module="${keep.split(':')[0]}"][data-key="${keep.split(':')[1]}"]`) as HTMLInputElement | null)?.focus();
+    if (keep) {
+      const el = this.root.querySelector(`[data-module="${keep.split(':')[0]}"][data-key="${keep.split(':')[1]}"]`) as HTMLInputElement | null;
+      if (el) {
+        el.value = typing;
+        el.focus();
+      }
+    }
     const problems = app.draftProblems();
     const errs = [...problems, ...(app.geometryError ? [`server: ${app.geometryError}`] : [])];
     $(this.root, '#g-errors').innerHTML = errs.map((e) => `<div>${esc(e)}</div>`).join('');
