@@ -72,3 +72,22 @@ def test_a_missing_target_is_an_argparse_error_with_exit_2(capsys):
         main(["move", "--sim"])
     assert e.value.code == 2
     assert "--target-mm" in capsys.readouterr().err
+
+
+def test_run_for_ends_when_less_than_a_nanosecond_is_left():
+    """The virtual clock counts whole ns: a sub-ns remainder must not loop for ever."""
+    import signal
+
+    from softtwin.move import SimSession
+    from softtwin.robot import default_robot_path, load_robot
+
+    s = SimSession(load_robot(default_robot_path()), seed=0, preroll_s=0.0)
+    signal.signal(signal.SIGALRM, lambda *_: (_ for _ in ()).throw(TimeoutError("run_for did not return")))
+    signal.alarm(10)
+    try:
+        t0 = s.now
+        s.run_for(0.0123456789012)
+        s.run_for(3e-10)
+    finally:
+        signal.alarm(0)
+    assert abs(s.now - (t0 + 0.0123456789012)) < 2e-9

@@ -199,7 +199,9 @@ class SimSession:
         """Run the twin and the loop's ``update`` for ``duration_s`` [s]."""
         end = self.now + duration_s
         status = None
-        while self.now < end - 1e-12:
+        # the virtual clock counts whole nanoseconds: a remainder below 1 ns would advance by 0
+        # and never end the loop
+        while self.now < end - 1e-9:
             self.device.advance(min(period_s, end - self.now))
             est = self.feed.estimate(self.now)
             if est is not None:

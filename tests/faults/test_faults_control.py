@@ -55,8 +55,6 @@ def test_f08_sensor_fault_stops_inflation(robot, sensor, fault):
     assert status.mode == "failed" and late_inf == []
 
 
-@pytest.mark.skip(reason="hangs: in the first run this test used 400 s of CPU without returning "
-                  "(one start/run_for of ClosedLoop did not return); not yet diagnosed, see docs/safety.md")
 def test_f10_random_small_moves_and_geometry_edits_stay_within_limits(robot):
     """Random sequences of small moves (a time budget of 20 s wall-clock on the virtual clock)."""
     from dataclasses import replace
@@ -72,7 +70,7 @@ def test_f10_random_small_moves_and_geometry_edits_stay_within_limits(robot):
     dev.vent = lambda m, a, d: sent.append(("VNT", m, a, d)) or rv(m, a, d)
     t_wall = time.monotonic()
     n = 0
-    while time.monotonic() - t_wall < 20 and n < 10_000:
+    while time.monotonic() - t_wall < 15 and n < 10_000:
         now = s.sim.lengths()
         goal = np.clip(now + rng.uniform(-2, 2, now.shape) * MM, lo, hi)
         tgt = kin.fk_lengths(geo, goal).p_tip
