@@ -132,8 +132,7 @@ class PtyTwin:
         self._pending_out = bytearray()
         self._delayed: list = []  # (due_s, n, direction, bytes)
         self._n = 0
-        self._rx_partial = bytearray()
-        self._tx_asm_partial = bytearray()
+        self._partial = {"rx": bytearray(), "tx": bytearray()}  # a line cut between reads
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> "PtyTwin":
@@ -312,24 +311,7 @@ class PtyTwin:
         self.bytes_in += len(data)
         if self._in_reset_until is not None:
             return  # the board is in reset: what it is sent is lost
-        f = self.faults["rx"]
-        if not f.active:
-            self.firmware.feed(data)
-            return
-        buf = self._rx_partial + data
-        *lines, rest = buf.split(b"\n")
-        self._rx_partial = bytearray(rest[-_PENDING_MAX:])
-        now = self.clock.now()
-        for line in lines:
-            out = f.apply(line + b"\n", now)
-            if out is None:
-                continue
-            t, line = out
-            if t > now:
-                self._n += 1
-                heapq.heappush(self._delayed, (t, self._n, "rx", line))
-            else:
-                self.firmware.feed(line)
+        self._through_faults("rx", data, self.firmware.feed, self.clock.now())
 
     def _run_firmware(self) -> None:
         now = self.clock.now()
@@ -350,23 +332,28 @@ class PtyTwin:
         out = self.firmware.take_output()
         if not out:
             return
-        f = self.faults["tx"]
+        self._through_faults("tx", out, self._queue_out, now)
+
+    def _through_faults(self, direction: str, data: bytes, deliver, now: float) -> None:
+        """Pass bytes of one direction ("rx": host -> firmware, "tx": firmware -> host) through
+        its line faults: whole lines are dropped, corrupted or delayed (queued until due);
+        without active faults the bytes go straight to ``deliver``."""
+        f = self.faults[direction]
         if not f.active:
-            self._queue_out(out)
+            deliver(data)
             return
-        buf = self._tx_asm_partial + out
-        *lines, rest = buf.split(b"\n")
-        self._tx_asm_partial = bytearray(rest)
+        *lines, rest = (self._partial[direction] + data).split(b"\n")
+        self._partial[direction] = bytearray(rest[-_PENDING_MAX:])
         for line in lines:
-            r = f.apply(line + b"\n", now)
-            if r is None:
+            out = f.apply(line + b"\n", now)
+            if out is None:
                 continue
-            t, line = r
+            t, line = out
             if t > now:
                 self._n += 1
-                heapq.heappush(self._delayed, (t, self._n, "tx", line))
+                heapq.heappush(self._delayed, (t, self._n, direction, line))
             else:
-                self._queue_out(line)
+                deliver(line)
 
     def _queue_out(self, data: bytes) -> None:
         self._pending_out += data
