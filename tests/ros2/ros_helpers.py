@@ -77,6 +77,12 @@ class Listener:
         t = [s for s, _ in self.got[key] if s >= since]
         return (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 else 0.0
 
+    def measure_rates(self, duration_s: float = 2.0, keys=("joints", "tf", "tip")) -> dict[str, float]:
+        """Spin for ``duration_s`` and return the rate [Hz] of each topic over that time."""
+        t0 = time.monotonic()
+        self.spin_until(lambda: False, duration_s)
+        return {k: self.rate_hz(k, t0) for k in keys}
+
     def close(self) -> None:
         self.ex.remove_node(self.node)
         self.node.destroy_node()

@@ -8,7 +8,6 @@ and this node).
 from __future__ import annotations
 
 import json
-import time
 
 import numpy as np
 import pytest
@@ -27,9 +26,7 @@ def listener(ros_context, bridge):
 
 
 def test_joint_states_tf_and_tip_pose_arrive_at_20_hz_or_more(listener, bridge):
-    t0 = time.monotonic()
-    listener.spin_until(lambda: False, 2.0)
-    rates = {k: listener.rate_hz(k, t0) for k in ("joints", "tf", "tip")}
+    rates = listener.measure_rates(2.0)
     print(f"measured rates [Hz]: {rates}")
     assert all(r >= MIN_RATE_HZ for r in rates.values()), (rates, bridge.output)
 

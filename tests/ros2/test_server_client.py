@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import time
 
 import numpy as np
 import pytest
@@ -43,9 +42,7 @@ def listener(ros_context, client_bridge):
 
 
 def test_a_server_client_bridge_publishes_the_servers_robot_at_20_hz_or_more(listener, client_bridge):
-    t0 = time.monotonic()
-    listener.spin_until(lambda: False, 2.0)
-    rates = {k: listener.rate_hz(k, t0) for k in ("joints", "tf", "tip")}
+    rates = listener.measure_rates(2.0)
     print(f"measured rates via the server [Hz]: {rates}")
     assert all(r >= MIN_RATE_HZ for r in rates.values()), (rates, client_bridge.output)
     assert len(listener.got["joints"][-1][1].name) == 6
