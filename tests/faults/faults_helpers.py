@@ -19,7 +19,7 @@ if str(_SERVER_TESTS) not in sys.path:
 from server_helpers import ServerThread, WsClient, reachable_tip_mm  # noqa: E402
 
 __all__ = ["ServerThread", "WsClient", "reachable_tip_mm", "FAR", "NEAR", "lines_after", "wait_lines",
-           "start_move", "wait_for", "figure", "ensure_idle", "actuation_after"]
+           "start_move", "start_actuating_move", "wait_for", "figure", "ensure_idle", "actuation_after"]
 
 FAR = [55, 50, 52, 50, 56, 51]  # actuator lengths [mm] of a target a few seconds away
 FAR_TARGETS = [FAR, [50, 55, 50, 56, 50, 52], [52, 51, 56, 50, 51, 55], [57, 53, 50, 52, 57, 50]]
@@ -88,6 +88,14 @@ def start_move(op: WsClient, srv: ServerThread, lengths_mm=None, heartbeat_s: fl
 def wait_actuating(srv: ServerThread, t0: float, timeout: float = 4.0) -> bool:
     """Until a pulse was sent after ``t0`` (the move really actuates)."""
     return bool(wait_for(lambda: actuation_after(srv.twin, t0), timeout))
+
+
+def start_actuating_move(op: WsClient, srv: ServerThread, **kw):
+    """:func:`start_move`, then wait until the move really sends a pulse; returns the target."""
+    t0 = time.monotonic()
+    target = start_move(op, srv, **kw)
+    assert wait_actuating(srv, t0), "the move sent no pulse"
+    return target
 
 
 def ensure_idle(srv: ServerThread, op: WsClient | None = None) -> None:

@@ -14,7 +14,7 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
 from faults_helpers import (FAR, NEAR, WsClient, actuation_after, fault_clients, fault_server,  # noqa: F401
-                            figure, lines_after, reachable_tip_mm, start_move, wait_actuating,
+                            figure, lines_after, reachable_tip_mm, start_actuating_move, start_move, wait_actuating,
                             wait_for, wait_lines)
 
 IDLE = "------"
@@ -31,9 +31,7 @@ def _no_resume(srv, t_from: float, watch_s: float = 0.6) -> None:
 def test_f01_operator_link_drops_mid_move(fault_server, fault_clients):
     srv = fault_server
     op = fault_clients("operator")
-    t_move = time.monotonic()
-    start_move(op, srv)
-    assert wait_actuating(srv, t_move)
+    start_actuating_move(op, srv)
     time.sleep(0.2)
     op.stop_heartbeats()
     t_drop = time.monotonic()
@@ -58,9 +56,7 @@ def test_f01_operator_link_drops_mid_move(fault_server, fault_clients):
 def test_f02_operator_socket_open_but_silent(fault_server, fault_clients):
     srv = fault_server
     op = fault_clients("operator")
-    t_move = time.monotonic()
-    start_move(op, srv)
-    assert wait_actuating(srv, t_move)
+    start_actuating_move(op, srv)
     op.stop_heartbeats()
     t_last = op.send({"type": "heartbeat"})  # last word; the socket stays open and answers pings
     ev = op.recv_until(lambda m: m["type"] == "event" and m["kind"] != "move_started", 3)
@@ -79,9 +75,7 @@ def test_f03_stop_lost_and_the_client_stops_heartbeating(fault_server, fault_cli
     """A client that stops its heartbeat when the user presses stop: the lost stop is covered."""
     srv = fault_server
     op = fault_clients("operator")
-    t_move = time.monotonic()
-    start_move(op, srv)
-    assert wait_actuating(srv, t_move)
+    start_actuating_move(op, srv)
     op.stop_heartbeats()
     t_stop = time.monotonic()  # the user pressed stop; the "stop" frame is lost (never sent)
     closes = wait_lines(srv.twin, t_stop, {"CLOSE"}, 1.0)
@@ -98,9 +92,7 @@ def test_f03_stop_lost_and_the_client_stops_heartbeating(fault_server, fault_cli
 def test_f03_stop_lost_while_the_web_client_keeps_heartbeating(fault_server, fault_clients):
     srv = fault_server
     op = fault_clients("operator")
-    t_move = time.monotonic()
-    start_move(op, srv)
-    assert wait_actuating(srv, t_move)
+    start_actuating_move(op, srv)
     t_stop = time.monotonic()  # "stop" lost; heartbeats go on as web/src/connection.ts sends them
     closes = wait_lines(srv.twin, t_stop, {"CLOSE"}, 0.6)
     figure("3 stop lost (web client heartbeats on)",
@@ -116,9 +108,7 @@ def test_f18_estop_vents_every_valve_within_100_ms_on_the_twin(fault_server, fau
     viewer = fault_clients("viewer", name="viewer")
     figures = []
     for who in (viewer, op):  # either client can e-stop
-        t_move = time.monotonic()
-        start_move(op, srv)
-        assert wait_actuating(srv, t_move)
+        start_actuating_move(op, srv)
         if not wait_for(lambda: srv.twin.valve_states() != "V" * n, 1):
             pytest.fail("every valve already venting before the e-stop: the figure would be void")
         t0 = who.send({"type": "estop"})
@@ -147,9 +137,7 @@ def test_f12_two_operators_one_lease_no_interleaving_either_can_estop(fault_serv
     a = fault_clients("operator", name="A")
     b = fault_clients("operator", name="B")
     assert a.welcome["role"] == "operator" and b.welcome["role"] == "viewer"
-    t_move = time.monotonic()
-    target_a = start_move(a, srv)
-    assert wait_actuating(srv, t_move)
+    target_a = start_actuating_move(a, srv)
     refused = []
     tgt_b = reachable_tip_mm(srv.service.robot, NEAR)
     for msg in ({"type": "move", "position_mm": tgt_b}, {"type": "set_target", "position_mm": tgt_b},
@@ -326,9 +314,7 @@ def test_f16_wall_clock_jumps_and_a_headset_clock_off_by_10_s(fault_server, faul
 def test_f11_1000_messages_per_s_are_rate_limited_latest_wins_queue_bounded(fault_server, fault_clients):
     srv = fault_server
     op = fault_clients("operator")
-    t_move = time.monotonic()
-    start_move(op, srv)
-    assert wait_actuating(srv, t_move)
+    start_actuating_move(op, srv)
     rng_targets = [reachable_tip_mm(srv.service.robot, [50 + (i % 5), 50, 51, 50, 52, 50]) for i in range(5)]
     t0 = time.monotonic()
     sent = 0
@@ -429,9 +415,7 @@ def test_f13_huge_nested_and_compressed_messages_close_only_that_connection(faul
 def test_f17_event_loop_blocked_stops_actuation(fault_server, fault_clients):
     srv = fault_server
     op = fault_clients("operator")
-    t_move = time.monotonic()
-    start_move(op, srv)
-    assert wait_actuating(srv, t_move)
+    start_actuating_move(op, srv)
     stalls = srv.service.watchdog.stalls
     t0 = time.monotonic()
     srv.service.loop.call_soon_threadsafe(time.sleep, 0.5)  # block the server's loop

@@ -8,7 +8,7 @@ import time
 import tracemalloc
 
 from faults_helpers import (actuation_after, fault_clients, fault_server, figure, lines_after,  # noqa: F401
-                            start_move, wait_actuating, wait_for)
+                            start_actuating_move, wait_for)
 from softtwin import protocol as p
 from softtwin.twin.plant import Valve
 
@@ -16,9 +16,7 @@ from softtwin.twin.plant import Valve
 def test_f04_serial_unplugged_mid_pulse(fault_server, fault_clients):
     srv = fault_server
     op = fault_clients("operator")
-    t_move = time.monotonic()
-    start_move(op, srv)
-    assert wait_actuating(srv, t_move)
+    start_actuating_move(op, srv)
     assert wait_for(lambda: "I" in srv.twin.valve_states() or "V" in srv.twin.valve_states(), 2, 0.001)
     t_pull = time.monotonic()
     srv.twin.unplug()
@@ -54,9 +52,7 @@ def test_f04b_host_silent_mid_pulse_firmware_watchdog_closes_within_300_ms(fault
     """The board stays powered but no host frame arrives (cable's data lines, host hung)."""
     srv = fault_server
     op = fault_clients("operator")
-    t_move = time.monotonic()
-    start_move(op, srv)
-    assert wait_actuating(srv, t_move)
+    start_actuating_move(op, srv)
     assert wait_for(lambda: srv.twin.valve_states() != "------", 2, 0.001)
     srv.twin.twin.set_line_faults("rx", drop=1.0)  # every host->firmware line lost
     t_cut = time.monotonic()
