@@ -126,6 +126,7 @@ def bench_robot(robot: Path, viewers: int, seconds: float, warmup_s: float = 1.5
         "robot": robot.name, "modules": svc.robot.n_modules, "viewers": viewers,
         "seconds": seconds, "states_per_s": n_states / seconds,
         "latency_ms": stats["latency"], "age_ms": stats["age"], "cpu_ms": stats["cpu"],
+        "wake_ms": stats["wake"],
         "viewer_states_min": min(counts["states"]), "loop_longest_gap_ms": svc.watchdog.longest_s * 1e3,
         "load_avg_1min": os.getloadavg()[0], "cpus": os.cpu_count(),
     }
@@ -259,12 +260,13 @@ def main(argv: list[str] | None = None) -> int:
           f"{'no recording' if a.no_record else 'recording to MCAP'} "
           f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs)")
     print(f"{'robot':16s}{'modules':>8s}{'states/s':>10s}{'p50 ms':>9s}{'p99 ms':>9s}{'max ms':>9s}"
-          f"{'age p50':>9s}{'age p99':>9s}{'cpu p50':>9s}{'cpu p99':>9s}")
+          f"{'age p50':>9s}{'age p99':>9s}{'cpu p50':>9s}{'cpu p99':>9s}{'wake p50':>9s}{'wake p99':>9s}")
     ok = True
     for r in results:
-        L, A, C = r["latency_ms"], r["age_ms"], r["cpu_ms"]
+        L, A, C, W = r["latency_ms"], r["age_ms"], r["cpu_ms"], r["wake_ms"]
         print(f"{r['robot']:16s}{r['modules']:8d}{r['states_per_s']:10.1f}{L['p50']:9.3f}{L['p99']:9.3f}"
-              f"{L['max']:9.2f}{A['p50']:9.3f}{A['p99']:9.3f}{C['p50']:9.3f}{C['p99']:9.3f}")
+              f"{L['max']:9.2f}{A['p50']:9.3f}{A['p99']:9.3f}{C['p50']:9.3f}{C['p99']:9.3f}"
+              f"{W['p50']:9.3f}{W['p99']:9.3f}")
         ok &= L["p99"] <= 2.0
     print("target p99 <= 2 ms:", "met" if ok else "NOT met")
     if safety:

@@ -1,9 +1,14 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from softtwin import kinematics as kin
 from softtwin.evaluation import lengths_trajectory
 from softtwin.observers import OBSERVERS, make_observer
+from softtwin.robot import load_robot
+
+ROBOTS = Path(__file__).resolve().parents[1] / "robots"
 
 
 def noisy_log(robot, seed=0, duration=10.0):
@@ -104,3 +109,48 @@ def test_default_observer_meets_its_accuracy_targets_on_a_richer_noisier_robot(p
     assert cc["X"]["mae"] <= 0.8 and cc["Y"]["mae"] <= 0.8
     assert cc["Global"]["max"] <= 5.0
     assert 2.0 < rigid["Global"]["mae"] < 6.0  # the paper's observer shows the paper's few mm
+
+
+@pytest.mark.parametrize("name, tare_s", [("cc", 0.0), ("rigid", 0.0), ("cc", 1.0)])
+def test_priming_the_chain_module_by_module_changes_no_estimate(name, tare_s):
+    """The server primes the chain as IMU 1..M come in; the estimate at the cycle's end must be
+    bit for bit the one computed from scratch, and only the last module is left to compute."""
+    robot = load_robot(ROBOTS / "peter-9.toml")
+    M = robot.n_modules
+    t, tof, roll, pitch, _ = noisy_log(robot, seed=3, duration=3.0)
+    plain, primed = make_observer(name, robot, tare_s), make_observer(name, robot, tare_s)
+    left = []
+    for k in range(len(t)):
+        if np.isfinite(tof[k]).any():  # TOF readings are fed as they come
+            for obs in (plain, primed):
+                obs.update(t[k], tof[k], None, None, estimate=False)
+        r, p = np.full(M, np.nan), np.full(M, np.nan)
+        for i in range(M - 1):  # IMU 1..M-1 of the cycle are in: prime them
+            r[i], p[i] = roll[k, i], pitch[k, i]
+            primed.prime(r, p, i + 1)
+        r[M - 1], p[M - 1] = roll[k, M - 1], pitch[k, M - 1]
+        a = plain.update(t[k], None, r, p)
+        before = list(primed._chain.keys)
+        b = primed.update(t[k], None, r, p)
+        left.append(sum(1 for x, y in zip(before, primed._chain.keys) if x != y))
+        assert np.array_equal(a.pose.p_upper, b.pose.p_upper, equal_nan=True)
+        assert np.array_equal(a.pose.p_tip, b.pose.p_tip, equal_nan=True)
+        assert np.array_equal(a.pose.lengths, b.pose.lengths, equal_nan=True)
+    settled = left[int(1.5 / 0.01):]  # after the tare window
+    assert np.median(settled) == 1  # the cycle's last frame: one module's work
+
+
+def test_the_incremental_chain_recomputes_from_the_lowest_changed_module(peter):
+    robot = load_robot(ROBOTS / "peter-9.toml")
+    geo = kin.Geometry.of(robot)
+    rng = np.random.default_rng(5)
+    chain = kin.Chain1(geo, kin.cc_local_1)
+    rows = [(0.05 + 0.003 * rng.standard_normal(), 0.1 * rng.standard_normal(), 0.1 * rng.standard_normal())
+            for _ in range(geo.n_modules)]
+    assert chain.run(rows) == geo.n_modules and chain.run(rows) == 0
+    for k in (6, 0, 8, 3):
+        rows[k] = (rows[k][0] + 1e-4, rows[k][1], rows[k][2])
+        assert chain.run(rows) == geo.n_modules - k
+        h, r, p = (np.array(c) for c in zip(*rows))
+        whole = kin.cc_from_sensors(geo, h, r, p)  # the vectorised model agrees
+        assert np.allclose(chain.pose(rows).p_tip, whole.p_tip, atol=1e-12)

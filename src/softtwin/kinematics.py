@@ -524,17 +524,22 @@ def inverse_kinematics(
 
 
 __all__ = [
+    "Chain1",
     "Geometry",
     "IKResult",
     "Pose",
     "arc_position",
     "bend_rotation",
     "cc_from_sensors",
+    "cc_from_sensors_1",
+    "cc_local_1",
     "curvature_from_normal",
     "fk_lengths",
     "inverse_kinematics",
     "normal_from_roll_pitch",
     "rigid_from_sensors",
+    "rigid_from_sensors_1",
+    "rigid_local_1",
     "roll_pitch_from_normal",
     "rot_x",
     "rot_y",
@@ -577,71 +582,135 @@ def _pose_from_lists(geo, pl, Rl, pu, Ru, lengths) -> Pose:
     return Pose(np.array(pl), np.array(Rl), p_upper, R_upper, tip, np.array(lengths))
 
 
-def _chain1(geo: Geometry, local) -> Pose:
-    pl, Rl, pu, Ru, lengths = [], [], [], [], []
-    R_B = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
-    p_B = [0.0, 0.0, 0.0]
-    for i in range(geo.n_modules):
-        R_rel, p_rel, l = local(i, R_B)
-        R_U = _mat_mul(R_B, R_rel)
-        d = _mat_vec(R_B, p_rel)
-        p_U = [p_B[0] + d[0], p_B[1] + d[1], p_B[2] + d[2]]
-        pl.append(p_B), Rl.append(R_B), pu.append(p_U), Ru.append(R_U)
-        lengths.extend(l)
-        hgt = float(geo.height[i])
-        R_B, p_B = R_U, [p_U[k] + hgt * R_U[k][2] for k in range(3)]  # x_{i+1}^base = x_i + d n
-    return _pose_from_lists(geo, pl, Rl, pu, Ru, lengths)
+class Chain1:
+    """The kinematic chain of one sample, base to tip, that remembers its prefix.
+
+    Module i's pose depends on its own inputs and on the modules below it only. The chain keeps,
+    for every module, the inputs it was computed with and its result; :meth:`run` recomputes
+    from the lowest module whose inputs changed, so a server that calls it as each module's
+    reading comes in (IMU 1..M in a telemetry cycle) does one module's work when the cycle's
+    last frame arrives instead of the whole chain. The arithmetic is the same either way: the
+    result is identical to computing the whole chain from scratch.
+
+    Parameters
+    ----------
+    geo : Geometry
+    local : callable (geo, i, R_B, *inputs_i) -> (R_rel, p_rel, lengths_i)
+        Module i's upper platform in its lower platform's frame (nested lists), given the lower
+        platform's world orientation ``R_B`` (IMUs measure in the world) and its inputs.
+    """
+
+    def __init__(self, geo: Geometry, local) -> None:
+        self.geo = geo
+        self.local = local
+        self.keys: list = [None] * geo.n_modules
+        self.rows: list = [None] * geo.n_modules  # (p_B, R_B, p_U, R_U, lengths_i)
+        self.height = [float(v) for v in geo.height]
+
+    def run(self, inputs, upto: int | None = None) -> int:
+        """Bring modules ``0 .. upto-1`` up to date with ``inputs`` (one tuple of floats per
+        module, compared exactly); returns how many modules were computed."""
+        M = self.geo.n_modules
+        upto = M if upto is None else min(int(upto), M)
+        keys, rows = self.keys, self.rows
+        k = 0
+        while k < upto and keys[k] == inputs[k]:
+            k += 1
+        if k == upto:
+            return 0
+        for j in range(k, M):  # everything above a changed module moves with it
+            keys[j] = None
+        if k == 0:
+            R_B = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+            p_B = [0.0, 0.0, 0.0]
+        else:
+            _, _, p_U, R_U, _ = rows[k - 1]
+            hgt = self.height[k - 1]
+            R_B, p_B = R_U, [p_U[c] + hgt * R_U[c][2] for c in range(3)]  # x_{i+1}^base = x_i + d n
+        local, geo = self.local, self.geo
+        for i in range(k, upto):
+            R_rel, p_rel, l = local(geo, i, R_B, *inputs[i])
+            R_U = _mat_mul(R_B, R_rel)
+            d = _mat_vec(R_B, p_rel)
+            p_U = [p_B[0] + d[0], p_B[1] + d[1], p_B[2] + d[2]]
+            rows[i] = (p_B, R_B, p_U, R_U, l)
+            keys[i] = inputs[i]
+            hgt = self.height[i]
+            R_B, p_B = R_U, [p_U[c] + hgt * R_U[c][2] for c in range(3)]
+        return upto - k
+
+    def pose(self, inputs) -> Pose:
+        """The whole chain's :class:`Pose` for ``inputs`` (recomputing what changed)."""
+        self.run(inputs)
+        rows = self.rows
+        lengths: list = []
+        for r in rows:
+            lengths.extend(r[4])
+        return _pose_from_lists(self.geo, [r[0] for r in rows], [r[1] for r in rows],
+                                [r[2] for r in rows], [r[3] for r in rows], lengths)
+
+
+def cc_local_1(geo: Geometry, i: int, R_B, h: float, roll: float, pitch: float):
+    """Constant-curvature module i from its TOF height and IMU angles (a :class:`Chain1` link)."""
+    cp = math.cos(pitch)
+    n = [math.sin(pitch), -math.sin(roll) * cp, math.cos(roll) * cp]
+    if geo.imu_world[i]:
+        n = _mat_t_vec(R_B, n)
+    norm = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    n = [n[0] / norm, n[1] / norm, n[2] / norm]
+    theta = math.acos(max(-1.0, min(1.0, n[2])))
+    sc = _sinc1(theta)
+    kx, ky = n[0] / sc, n[1] / sc
+    s = h * math.cos(theta) / sc  # s = h cos(theta) theta / sin(theta)
+    a, b = sc, 0.5 * _sinc1(0.5 * theta) ** 2
+    wx, wy = -ky, kx
+    R = [
+        [1 - b * wy * wy, b * wx * wy, a * wy],
+        [b * wx * wy, 1 - b * wx * wx, -a * wx],
+        [-a * wy, a * wx, 1 - b * (wx * wx + wy * wy)],
+    ]
+    I = b  # (1 - cos theta) / theta^2
+    p = [s * kx * I, s * ky * I, s * sc]
+    r = float(geo.radius[i])
+    l = [s - r * (kx * c + ky * sn) for c, sn in zip(geo.cos_a[i].tolist(), geo.sin_a[i].tolist())]
+    return R, p, l
+
+
+def rigid_local_1(geo: Geometry, i: int, R_B, h: float, roll: float, pitch: float):
+    """The paper's rigid module i from its TOF height and IMU angles (a :class:`Chain1` link)."""
+    R = _rxry(roll, pitch)
+    if geo.imu_world[i]:
+        R = _mat_mul([[R_B[0][k], R_B[1][k], R_B[2][k]] for k in range(3)], R)  # R_B^T R
+    r = float(geo.radius[i])
+    l = []
+    for c, sn in zip(geo.cos_a[i].tolist(), geo.sin_a[i].tolist()):
+        p = [r * c, r * sn, 0.0]
+        top = _mat_vec(R, p)
+        l.append(math.sqrt((top[0] - p[0]) ** 2 + (top[1] - p[1]) ** 2 + (top[2] + h) ** 2))
+    return R, [0.0, 0.0, h], l
+
+
+def sensor_inputs_1(h, roll, pitch) -> list | None:
+    """Per-module input tuples ``(h, roll, pitch)`` for :class:`Chain1`; None if any is not finite."""
+    rows = list(zip(map(float, h), map(float, roll), map(float, pitch)))
+    for row in rows:
+        for v in row:
+            if not math.isfinite(v):
+                return None
+    return rows
 
 
 def cc_from_sensors_1(geo: Geometry, h, roll, pitch) -> Pose:
     """:func:`cc_from_sensors` for one sample (h, roll, pitch: sequences of M floats)."""
-    h, roll, pitch = [float(v) for v in h], [float(v) for v in roll], [float(v) for v in pitch]
-    if not all(map(math.isfinite, h + roll + pitch)):
-        return cc_from_sensors(geo, np.array(h), np.array(roll), np.array(pitch))  # NaN rules
-
-    def local(i, R_B):
-        cp = math.cos(pitch[i])
-        n = [math.sin(pitch[i]), -math.sin(roll[i]) * cp, math.cos(roll[i]) * cp]
-        if geo.imu_world[i]:
-            n = _mat_t_vec(R_B, n)
-        norm = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
-        n = [n[0] / norm, n[1] / norm, n[2] / norm]
-        theta = math.acos(max(-1.0, min(1.0, n[2])))
-        sc = _sinc1(theta)
-        kx, ky = n[0] / sc, n[1] / sc
-        s = h[i] * math.cos(theta) / sc  # s = h cos(theta) theta / sin(theta)
-        a, b = sc, 0.5 * _sinc1(0.5 * theta) ** 2
-        wx, wy = -ky, kx
-        R = [
-            [1 - b * wy * wy, b * wx * wy, a * wy],
-            [b * wx * wy, 1 - b * wx * wx, -a * wx],
-            [-a * wy, a * wx, 1 - b * (wx * wx + wy * wy)],
-        ]
-        I = b  # (1 - cos theta) / theta^2
-        p = [s * kx * I, s * ky * I, s * sc]
-        r = float(geo.radius[i])
-        l = [s - r * (kx * c + ky * sn) for c, sn in zip(geo.cos_a[i].tolist(), geo.sin_a[i].tolist())]
-        return R, p, l
-
-    return _chain1(geo, local)
+    rows = sensor_inputs_1(h, roll, pitch)
+    if rows is None:
+        return cc_from_sensors(geo, np.asarray(h, float), np.asarray(roll, float), np.asarray(pitch, float))  # NaN rules
+    return Chain1(geo, cc_local_1).pose(rows)
 
 
 def rigid_from_sensors_1(geo: Geometry, h, roll, pitch) -> Pose:
     """:func:`rigid_from_sensors` for one sample (h, roll, pitch: sequences of M floats)."""
-    h, roll, pitch = [float(v) for v in h], [float(v) for v in roll], [float(v) for v in pitch]
-    if not all(map(math.isfinite, h + roll + pitch)):
-        return rigid_from_sensors(geo, np.array(h), np.array(roll), np.array(pitch))
-
-    def local(i, R_B):
-        R = _rxry(roll[i], pitch[i])
-        if geo.imu_world[i]:
-            R = _mat_mul([[R_B[0][k], R_B[1][k], R_B[2][k]] for k in range(3)], R)  # R_B^T R
-        r = float(geo.radius[i])
-        l = []
-        for c, sn in zip(geo.cos_a[i].tolist(), geo.sin_a[i].tolist()):
-            p = [r * c, r * sn, 0.0]
-            top = _mat_vec(R, p)
-            l.append(math.sqrt((top[0] - p[0]) ** 2 + (top[1] - p[1]) ** 2 + (top[2] + h[i]) ** 2))
-        return R, [0.0, 0.0, h[i]], l
-
-    return _chain1(geo, local)
+    rows = sensor_inputs_1(h, roll, pitch)
+    if rows is None:
+        return rigid_from_sensors(geo, np.asarray(h, float), np.asarray(roll, float), np.asarray(pitch, float))
+    return Chain1(geo, rigid_local_1).pose(rows)

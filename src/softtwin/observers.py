@@ -90,6 +90,9 @@ class Observer:
         """The same model for one sample (the online path)."""
         raise NotImplementedError
 
+    #: the model's :class:`kinematics.Chain1` link (the online path keeps the chain's prefix)
+    local_1 = None
+
     # --- online ------------------------------------------------------------------------------
     def reset(self) -> None:
         M = self.geo.n_modules
@@ -100,8 +103,9 @@ class Observer:
         self.t0 = np.nan  # time of the first update
         self._tare_sum = np.zeros((M, 3))
         self.R_tare = None  # (M, 3, 3): rotation of each IMU's calibration pose, once known
+        self._chain = kin.Chain1(self.geo, type(self).local_1) if type(self).local_1 is not None else None
 
-    def update(self, t, tof=None, roll=None, pitch=None) -> Estimate:
+    def update(self, t, tof=None, roll=None, pitch=None, estimate: bool = True) -> Estimate | None:
         """Fuse the readings of one time step.
 
         Parameters
@@ -111,6 +115,8 @@ class Observer:
             TOF readings (with their offset, as the sensor gives them); NaN = no new reading.
         roll, pitch : array_like (M,) [rad], optional
             IMU angles; NaN = no new reading.
+        estimate : bool
+            Return :meth:`estimate` (False: only fuse, return None; the next estimate sees it).
         """
         self.t = float(t)
         if not np.isfinite(self.t0):
@@ -128,7 +134,33 @@ class Observer:
                 r, p = self._tare_online(r, p)
             self.roll = np.where(np.isfinite(r), r, self.roll)
             self.pitch = np.where(np.isfinite(p), p, self.pitch)
-        return self.estimate()
+        return self.estimate() if estimate else None
+
+    def prime(self, roll, pitch, upto: int) -> int:
+        """Compute the kinematic chain of modules ``0 .. upto-1`` ahead of time, for IMU angles
+        still to be fed to :meth:`update` (NaN = none: the held angle), so that the update that
+        completes the cycle computes only the modules above. Changes no state that results
+        depend on: an estimate is the same with or without it. Returns the modules computed.
+
+        Parameters
+        ----------
+        roll, pitch : array_like (M,) [rad]
+        upto : int
+        """
+        if self._chain is None or upto <= 0:
+            return 0
+        r = np.asarray(roll, dtype=float)
+        p = np.asarray(pitch, dtype=float)
+        if self.tare_s > 0:
+            if self.R_tare is None:
+                return 0  # the calibration window (or its end) decides: nothing to guess
+            r, p = _untare(self.R_tare, r, p)
+        r = np.where(np.isfinite(r), r, self.roll)
+        p = np.where(np.isfinite(p), p, self.pitch)
+        rows = kin.sensor_inputs_1([f.x for f in self.filters[:upto]], r[:upto], p[:upto])
+        if rows is None:
+            return 0
+        return self._chain.run(rows + [None] * (self.geo.n_modules - upto), upto)
 
     def _tare_online(self, r, p):
         if self.R_tare is None and self.t - self.t0 < self.tare_s:
@@ -142,7 +174,8 @@ class Observer:
     def estimate(self) -> Estimate:
         """The current estimate (no new readings)."""
         h = np.array([f.x for f in self.filters])
-        pose = self.model_1(h, self.roll, self.pitch)
+        rows = kin.sensor_inputs_1(h, self.roll, self.pitch) if self._chain is not None else None
+        pose = self._chain.pose(rows) if rows is not None else self.model_1(h, self.roll, self.pitch)
         valid = bool(np.all(np.isfinite(h)) and np.all(np.isfinite(self.roll)) and np.all(np.isfinite(self.pitch)))
         return Estimate(self.t, pose, h, self.roll.copy(), self.pitch.copy(), valid)
 
@@ -235,6 +268,8 @@ class RigidObserver(Observer):
     def model_1(self, h, roll, pitch):
         return kin.rigid_from_sensors_1(self.geo, h, roll, pitch)
 
+    local_1 = staticmethod(kin.rigid_local_1)
+
 
 class CurvatureObserver(Observer):
     """Gated reading-proportional Kalman filter + constant-curvature module model (default)."""
@@ -256,6 +291,8 @@ class CurvatureObserver(Observer):
 
     def model_1(self, h, roll, pitch):
         return kin.cc_from_sensors_1(self.geo, h, roll, pitch)
+
+    local_1 = staticmethod(kin.cc_local_1)
 
 
 OBSERVERS: dict[str, type[Observer]] = {"cc": CurvatureObserver, "rigid": RigidObserver}

@@ -26,9 +26,9 @@ Lengths in recordings are in metres (SI, as Foxglove expects); keys carry ``_m``
 Log times are nanoseconds on a monotonic clock anchored once to the wall clock when the
 recording starts (wall-clock jumps during a session never reorder it).
 
-Writing happens on a background thread behind a bounded queue: :meth:`Recorder.write` never
-blocks the server's event loop; when the disk cannot keep up, messages are dropped and counted
-(:attr:`Recorder.dropped`).
+Writing happens in a child process fed in batches (:class:`Recorder`): :meth:`Recorder.write`
+never blocks the server's event loop and the encoding never takes its GIL; when the disk cannot
+keep up, messages are dropped and counted (:attr:`Recorder.dropped`).
 """
 
 from __future__ import annotations
@@ -36,7 +36,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import queue
 import threading
 import time
 from pathlib import Path
@@ -180,7 +179,9 @@ SOFTTWIN_SCHEMAS: dict[str, dict] = {
             "t_s": _NUM, "tof_m": {"type": "array", "items": _NUM_OR_NULL},
             "roll_rad": {"type": "array", "items": _NUM_OR_NULL},
             "pitch_rad": {"type": "array", "items": _NUM_OR_NULL},
-            "epoch": {"type": "integer", "description": "incremented when the observer is reset"}},
+            "epoch": {"type": "integer", "description": "incremented when the observer is reset"},
+            "estimate": {"type": "boolean", "description": "an /estimate follows this update "
+                         "(false: readings fed as they came, estimated with the cycle's last; default true)"}},
         ("t_s", "tof_m", "roll_rad", "pitch_rad")),
     "softtwin.Estimate": _obj("softtwin.Estimate", "One observation of the robot (SI)", {
         "t_s": _NUM, "observer": {"type": "string"}, "valid": {"type": "boolean"},
@@ -337,6 +338,13 @@ def _finite(o):
 class Recorder:
     """Record a session to one MCAP file from any thread, without blocking.
 
+    The MCAP writer runs in a child process (``python -m softtwin.recording``): the server's
+    threads only append messages to a list; a feeder thread wakes every ``batch_period_s``,
+    pickles what came in and writes it to the child's stdin in one piece. So the JSON encoding,
+    the chunking and the compression never compete with the event loop for the GIL (they used to
+    delay the state messages by up to a millisecond), and the file is finished even when the
+    server is killed (the child reads end-of-file and writes the summary).
+
     Parameters
     ----------
     path : str or Path
@@ -344,9 +352,12 @@ class Recorder:
     metadata : dict of str, optional
         Written as the MCAP metadata record ``softtwin``.
     queue_size : int
-        Messages waiting for the writer thread; beyond it new ones are dropped and counted.
+        Messages waiting for the feeder thread; beyond it new ones are dropped and counted.
     flush_period_s : float [s]
-        The open chunk is written out at least this often (a crash loses at most that much).
+        The open chunk is written out at least this often (a crash of the machine loses at most
+        that much).
+    batch_period_s : float [s]
+        How often queued messages go to the writer process.
 
     Examples
     --------
@@ -356,28 +367,32 @@ class Recorder:
     """
 
     def __init__(self, path: str | Path, metadata: dict[str, str] | None = None,
-                 queue_size: int = 20000, flush_period_s: float = 2.0) -> None:
-        from mcap.writer import CompressionType, Writer
+                 queue_size: int = 20000, flush_period_s: float = 2.0,
+                 batch_period_s: float = 0.05) -> None:
+        import os
+        import subprocess
+        import sys
 
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "wb")
-        self._writer = Writer(self._file, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library="softtwin")
-        if metadata:
-            self._writer.add_metadata("softtwin", {str(k): str(v) for k, v in metadata.items()})
-        self._schema_ids: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
-        self._seq: dict[str, int] = {}
-        self._q: queue.Queue = queue.Queue(maxsize=queue_size)
+        self.queue_size = int(queue_size)
+        self.batch_period_s = float(batch_period_s)
         self.dropped = 0
-        self.written = 0
-        self.flush_period_s = flush_period_s
+        self._buf: list = []
+        self._lock = threading.Lock()
         self._wall0_ns = time.time_ns()
         self._mono0_ns = time.monotonic_ns()
         self._closed = False
-        self._lock = threading.Lock()
-        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._failed = False
+        src = str(Path(__file__).resolve().parents[1])
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+            [src] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else []))}
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "softtwin.recording", str(self.path),
+             json.dumps({str(k): str(v) for k, v in (metadata or {}).items()}), str(float(flush_period_s))],
+            stdin=subprocess.PIPE, env=env, start_new_session=True)  # Ctrl-C stops the server, not it
+        self._wake = threading.Event()
+        self._thread = threading.Thread(target=self._feed, name="mcap-feeder", daemon=True)
         self._thread.start()
 
     def now_ns(self) -> int:
@@ -400,16 +415,17 @@ class Recorder:
         t_ns : int, optional
             Log time [ns] (default: now, see :meth:`now_ns`).
         """
-        if self._closed:
-            return False
         if topic not in TOPICS:
             raise ValueError(f"Recorder.write: unknown topic {topic!r} (known: {', '.join(TOPICS)})")
-        try:
-            self._q.put_nowait((topic, obj, self.now_ns() if t_ns is None else int(t_ns)))
-            return True
-        except queue.Full:
-            self.dropped += 1
+        if self._closed or self._failed:
             return False
+        item = (topic, obj, self.now_ns() if t_ns is None else int(t_ns))
+        with self._lock:
+            if len(self._buf) >= self.queue_size:
+                self.dropped += 1
+                return False
+            self._buf.append(item)
+        return True
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Write what is queued, finish the file (summary, index). Idempotent."""
@@ -417,60 +433,129 @@ class Recorder:
             if self._closed:
                 return
             self._closed = True
-        self._q.put(None)
+        self._wake.set()
         self._thread.join(timeout_s)
+        try:
+            self._proc.wait(timeout_s)
+        except Exception:
+            log.error("recording %s: the writer did not finish in %g s", self.path, timeout_s)
+            self._proc.kill()
+        if self._proc.returncode:
+            log.error("recording %s: the writer exited with status %s", self.path, self._proc.returncode)
         if self.dropped:
             log.warning("recording %s: %d messages dropped (disk too slow)", self.path, self.dropped)
 
-    # --- writer thread ---------------------------------------------------------------------
-    def _channel(self, topic: str) -> int:
-        cid = self._channels.get(topic)
-        if cid is None:
-            name = TOPICS[topic]
-            sid = self._schema_ids.get(name)
-            if sid is None:
-                sid = self._writer.register_schema(
-                    name=name, encoding="jsonschema", data=json.dumps(SCHEMAS[name]).encode())
-                self._schema_ids[name] = sid
-            cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
-            self._channels[topic] = cid
-            self._seq[topic] = 0
-        return cid
+    # --- feeder thread ---------------------------------------------------------------------
+    def _feed(self) -> None:
+        import pickle
+        import struct
 
-    def _run(self) -> None:
-        next_flush = time.monotonic() + self.flush_period_s
+        pipe = self._proc.stdin
         try:
             while True:
-                try:
-                    item = self._q.get(timeout=max(0.01, next_flush - time.monotonic()))
-                except queue.Empty:
-                    item = False
-                if item is None:
-                    break
-                if item:
-                    topic, obj, t_ns = item
+                self._wake.wait(self.batch_period_s)  # a timer, not a wake-up per message
+                with self._lock:
+                    batch, self._buf = self._buf, []
+                    closing = self._closed
+                if batch and not self._failed:
+                    data = pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL)
                     try:
-                        data = json.dumps(_finite(obj), separators=(",", ":"),
-                                          default=_json_default, allow_nan=False).encode()
-                    except (TypeError, ValueError) as exc:
-                        log.error("recording: cannot encode a %s message: %s", topic, exc)
-                        continue
-                    cid = self._channel(topic)
-                    self._seq[topic] += 1
-                    self._writer.add_message(cid, log_time=t_ns, publish_time=t_ns, data=data,
-                                             sequence=self._seq[topic])
-                    self.written += 1
-                if time.monotonic() >= next_flush:
-                    self._writer.flush()
-                    next_flush = time.monotonic() + self.flush_period_s
-        except Exception:  # a broken disk must not take the server down
-            log.exception("recording %s failed", self.path)
+                        pipe.write(struct.pack("<I", len(data)) + data)
+                        pipe.flush()
+                    except (BrokenPipeError, OSError) as exc:
+                        self._failed = True
+                        log.error("recording %s: the writer process is gone (%s); not recording", self.path, exc)
+                if closing:
+                    break
         finally:
             try:
-                self._writer.finish()
-            except Exception:
-                log.exception("recording %s: cannot finish the file", self.path)
-            self._file.close()
+                pipe.close()
+            except OSError:
+                pass
+
+
+def _writer_main(argv: list[str]) -> int:
+    """The writer process: length-prefixed pickled batches of ``(topic, obj, t_ns)`` on stdin
+    (from its parent :class:`Recorder` only) -> one MCAP file; finishes it at end-of-file."""
+    import pickle
+    import struct
+    import sys
+
+    from mcap.writer import CompressionType, Writer
+
+    path, metadata, flush_period_s = argv[0], json.loads(argv[1]), float(argv[2])
+    f = open(path, "wb")
+    writer = Writer(f, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
+    writer.start(profile="", library="softtwin")
+    if metadata:
+        writer.add_metadata("softtwin", metadata)
+    schema_ids: dict[str, int] = {}
+    channels: dict[str, int] = {}
+    seq: dict[str, int] = {}
+
+    def channel(topic: str) -> int:
+        cid = channels.get(topic)
+        if cid is None:
+            name = TOPICS[topic]
+            if name not in schema_ids:
+                schema_ids[name] = writer.register_schema(
+                    name=name, encoding="jsonschema", data=json.dumps(SCHEMAS[name]).encode())
+            cid = channels[topic] = writer.register_channel(
+                topic=topic, message_encoding="json", schema_id=schema_ids[name])
+            seq[topic] = 0
+        return cid
+
+    import os
+    import select
+
+    fd = sys.stdin.fileno()
+    buf = bytearray()
+    next_flush = time.monotonic() + flush_period_s
+    dirty = False
+    status = 0
+    try:
+        while True:
+            ready, _, _ = select.select([fd], [], [], max(0.0, next_flush - time.monotonic()))
+            if ready:
+                chunk = os.read(fd, 1 << 20)
+                if not chunk:
+                    break  # the server closed the pipe (or died): finish the file
+                buf += chunk
+                while len(buf) >= 4:
+                    (n,) = struct.unpack_from("<I", buf)
+                    if len(buf) < 4 + n:
+                        break
+                    batch = pickle.loads(bytes(buf[4:4 + n]))
+                    del buf[:4 + n]
+                    for topic, obj, t_ns in batch:
+                        try:
+                            payload = json.dumps(_finite(obj), separators=(",", ":"),
+                                                 default=_json_default, allow_nan=False).encode()
+                        except (TypeError, ValueError) as exc:
+                            log.error("recording: cannot encode a %s message: %s", topic, exc)
+                            continue
+                        cid = channel(topic)
+                        seq[topic] += 1
+                        writer.add_message(cid, log_time=t_ns, publish_time=t_ns, data=payload,
+                                           sequence=seq[topic])
+                        dirty = True
+            if time.monotonic() >= next_flush:
+                if dirty:
+                    writer.flush()
+                    f.flush()
+                    dirty = False
+                next_flush = time.monotonic() + flush_period_s
+    except Exception:  # a broken disk must not take the server down
+        log.exception("recording %s failed", path)
+        status = 1
+    finally:
+        try:
+            writer.finish()
+        except Exception:
+            log.exception("recording %s: cannot finish the file", path)
+            status = 1
+        f.close()
+    return status
 
 
 def read_recording(path: str | Path, topics=None) -> Iterator[tuple[str, int, dict]]:
@@ -506,3 +591,12 @@ def read_recording(path: str | Path, topics=None) -> Iterator[tuple[str, int, di
             out.sort(key=lambda r: r[1])
     for topic, t, data in out:
         yield topic, t, json.loads(data)
+
+
+if __name__ == "__main__":  # the writer process of a Recorder
+    import signal
+    import sys
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    logging.basicConfig(level=logging.WARNING, format="softtwin recording: %(message)s")
+    sys.exit(_writer_main(sys.argv[1:]))

@@ -151,7 +151,7 @@ def replay_file(path: str | Path, observer: str | None = None, robot=None) -> Re
         for t_ns, m in robots[1:]:
             bounds.append((t_ns, robot_from_dict(m["robot"], f"{path} /robot")))
     source = "observer/input" if inputs else "sensors"
-    all_t, all_tip, n_seg = [], [], 0
+    all_t, all_tip, all_est, n_seg = [], [], [], 0
     for k, (start_ns, rob) in enumerate(bounds):
         end_ns = bounds[k + 1][0] if k + 1 < len(bounds) else math.inf
         M = rob.n_modules
@@ -162,10 +162,12 @@ def replay_file(path: str | Path, observer: str | None = None, robot=None) -> Re
             roll = [_arr(m["roll_rad"], M) for m in seg]
             pitch = [_arr(m["pitch_rad"], M) for m in seg]
             epoch = [m.get("epoch", 0) for m in seg]
+            est = [m.get("estimate", True) is not False for m in seg]
         else:
             sens = [(topic, t_ns, m) for topic, t_ns, m in msgs
                     if topic in ("/sensors/tof", "/sensors/imu") and start_ns <= t_ns < end_ns]
             t, tof, roll, pitch, epoch = _rows_from_sensors(sens, M)
+            est = [True] * len(t)
         if not t:
             continue
         t = np.asarray(t, float)
@@ -179,16 +181,17 @@ def replay_file(path: str | Path, observer: str | None = None, robot=None) -> Re
             all_t.append(t[a:b])
             all_tip.append(pose.p_tip)
             n_seg += 1
+        all_est.append(np.asarray(est, bool))
     if not all_t:
         raise ValueError(f"{path}: no sensor data")
     t = np.concatenate(all_t)
     tip = np.concatenate(all_tip)
+    est_rows = np.concatenate(all_est)  # the rows the server took an estimate at
     rec = [m for topic, _, m in msgs if topic == "/estimate"]
     recorded = None
-    if inputs and len(rec) == len(inputs) and (observer is None or observer == recorded_observer):
-        recorded = np.array([m["tip_m"] if m.get("tip_m") else [np.nan] * 3 for m in rec], float)
-        if recorded.shape != tip.shape:
-            recorded = None
+    if inputs and len(rec) == int(est_rows.sum()) and (observer is None or observer == recorded_observer):
+        recorded = np.full(tip.shape, np.nan)
+        recorded[est_rows] = np.array([m["tip_m"] if m.get("tip_m") else [np.nan] * 3 for m in rec], float)
     truth_msgs = [m for topic, _, m in msgs if topic == "/truth"]
     truth = None
     if truth_msgs:

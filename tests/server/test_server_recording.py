@@ -45,12 +45,54 @@ def test_an_unfinished_recording_is_read_up_to_its_last_chunk(tmp_path):
     rec = Recorder(path, flush_period_s=0.05)
     for i in range(20):
         rec.write("/events", {"kind": "n", "message": str(i)})
-    time.sleep(0.3)  # flushed, not finished
     partial = tmp_path / "partial.mcap"
-    partial.write_bytes(path.read_bytes())
+    deadline = time.monotonic() + 10
+    while True:  # flushed, not finished (the writer process takes a moment to start)
+        time.sleep(0.05)
+        partial.write_bytes(path.read_bytes() if path.exists() else b"")
+        msgs = list(read_recording(partial))
+        if len(msgs) == 20 or time.monotonic() > deadline:
+            break
     rec.close()
-    msgs = list(read_recording(partial))
     assert [m["message"] for _, _, m in msgs] == [str(i) for i in range(20)]
+
+
+def test_a_recording_survives_the_server_being_killed(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    path = tmp_path / "k.mcap"
+    code = ("import sys, time; from softtwin.recording import Recorder\n"
+            f"rec = Recorder({str(path)!r}, flush_period_s=60)\n"
+            "for i in range(50): rec.write('/events', {'kind': 'n', 'message': str(i)})\n"
+            "time.sleep(0.3); print('written', flush=True); time.sleep(60)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "written"
+    os.kill(proc.pid, signal.SIGKILL)  # no close(): the writer process sees end-of-file
+    proc.wait(5)
+    deadline = time.monotonic() + 10
+    from mcap.reader import make_reader
+
+    while time.monotonic() < deadline:
+        try:
+            with open(path, "rb") as f:
+                summary = make_reader(f).get_summary()
+            if summary is not None:
+                break
+        except Exception:
+            pass
+        time.sleep(0.05)
+    assert summary is not None and summary.statistics.message_count == 50  # finished, indexed
+
+
+def test_a_full_recorder_drops_and_counts_instead_of_blocking(tmp_path):
+    rec = Recorder(tmp_path / "d.mcap", queue_size=10, batch_period_s=10)
+    accepted = [rec.write("/events", {"kind": "n", "message": str(i)}) for i in range(15)]
+    assert accepted == [True] * 10 + [False] * 5 and rec.dropped == 5
+    rec.close()
+    assert [m["message"] for _, _, m in read_recording(tmp_path / "d.mcap")] == [str(i) for i in range(10)]
 
 
 def test_quaternions_of_rotation_matrices():

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
+import orjson
 
 from .. import __version__
 from .. import kinematics as kin
@@ -138,16 +139,20 @@ class LatencyLog:
         self.latency: collections.deque = collections.deque(maxlen=maxlen)
         self.age: collections.deque = collections.deque(maxlen=maxlen)
         self.cpu: collections.deque = collections.deque(maxlen=maxlen)
+        self.wake: collections.deque = collections.deque(maxlen=maxlen)
         self._open: dict[float, list] = {}
         self.cpu0 = 0.0  # event-loop thread CPU time when the current telemetry burst came in
+        self.t_drain = 0.0  # monotonic time the loop started on the current burst
 
     def clear(self) -> None:
         self.latency.clear()
         self.age.clear()
         self.cpu.clear()
+        self.wake.clear()
 
     def add_probe(self, probe_t: float, oldest_t: float, n_clients: int) -> None:
         if n_clients > 0:
+            self.wake.append(max(0.0, self.t_drain - probe_t))
             self._open[probe_t] = [n_clients, 0.0, oldest_t, self.cpu0]
             if len(self._open) > 1000:  # clients that never send: forget the oldest
                 for k in list(self._open)[:500]:
@@ -173,14 +178,16 @@ class LatencyLog:
         return {f"p{q}": float(np.percentile(a, q)) for q in qs} | {"n": int(a.size), "max": float(a.max())}
 
     def percentiles_ms(self, qs=(50, 99)) -> dict[str, dict]:
-        """``{"latency": {"p50", "p99", "max", "n"}, "age": {...}, "cpu": {...}}`` in ms.
+        """``{"latency": {"p50", "p99", "max", "n"}, "age": {...}, "cpu": {...}, "wake": {...}}``
+        in ms.
 
         ``cpu``: CPU time of the event-loop thread from the burst's arrival to the last send
         (observer, state, JSON, every client's send): the part that does not depend on how
-        busy the machine is.
+        busy the machine is. ``wake``: from the frame's read to the loop starting on it (the
+        thread hand-over).
         """
         return {"latency": self._pct(self.latency, qs), "age": self._pct(self.age, qs),
-                "cpu": self._pct(self.cpu, qs)}
+                "cpu": self._pct(self.cpu, qs), "wake": self._pct(self.wake, qs)}
 
 
 def _r(values, digits: int = 3) -> list:
@@ -320,9 +327,10 @@ class RobotService:
         self._credit_t = time.monotonic()
         self._force_push = False
         self._oldest_unsent = math.inf
-        self._pend_tof = self._pend_roll = self._pend_pitch = None
+        self._pend_roll = self._pend_pitch = None  # IMU angles of the cycle not yet complete
         self._pend_t = -math.inf
         self._pend_since: float | None = None
+        self._fed = False  # TOF readings fed since the last estimate
         # threads
         self._control_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="control")
         self._safety_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="safety")
@@ -453,8 +461,9 @@ class RobotService:
             first = not self._ever_ready
             self._ever_ready = True
             self._t_offset = None
-            self._pend_tof = self._pend_roll = self._pend_pitch = None
+            self._pend_roll = self._pend_pitch = None
             self._pend_t, self._pend_since = -math.inf, None
+            self._fed = False
             self.observer.reset()
             self._epoch += 1
             self.sensors = _Sensors(self.robot.n_modules)
@@ -500,7 +509,15 @@ class RobotService:
 
     # ================================================================== telemetry (loop)
     def _drain(self) -> None:
+        """Loop: take in a burst of telemetry.
+
+        TOF readings go to the observer's filters as they come (at their own sample time);
+        IMU angles wait for the end of their cycle (the firmware sends STA, then IMU 1..M) and
+        meanwhile the observer computes the kinematic chain of the modules already in
+        (:meth:`Observer.prime`), so the frame that completes a cycle finds one module's work
+        left before the state goes out. One estimate per cycle."""
         self.latency.cpu0 = time.thread_time()
+        self.latency.t_drain = time.monotonic()
         self._wake_pending = False
         inbox = self._inbox
         if not inbox:
@@ -509,7 +526,7 @@ class RobotService:
         while inbox:
             samples.append(inbox.popleft())
         M = self.robot.n_modules
-        tof, roll, pitch = self._pend_tof, self._pend_roll, self._pend_pitch
+        roll, pitch = self._pend_roll, self._pend_pitch
         t_max = self._pend_t
         probe = -math.inf
         sensor_data = False
@@ -533,6 +550,10 @@ class RobotService:
                     if roll is None:
                         roll = np.full(M, np.nan)
                         pitch = np.full(M, np.nan)
+                    elif math.isfinite(roll[i]):  # a second reading before its cycle ended: feed the first
+                        self._observe(t_max, None, roll, pitch, estimate=False)
+                        roll = np.full(M, np.nan)
+                        pitch = np.full(M, np.nan)
                     roll[i] = s.roll_rad
                     pitch[i] = s.pitch_rad
                     s_.roll[i] = s.roll_rad
@@ -548,13 +569,10 @@ class RobotService:
                 s_.tof_t[i] = s.host_t_s
                 s_.tof_m[i] = s.distance_m if s.ok else None
                 if s.ok and s.distance_m is not None:
-                    if tof is None:
-                        tof = np.full(M, np.nan)
-                    elif math.isfinite(tof[i]):  # a second reading before a cycle ended: feed the first
-                        self._observe(t_max, tof, roll, pitch)
-                        tof = np.full(M, np.nan)
-                        roll = pitch = None
+                    tof = np.full(M, np.nan)
                     tof[i] = s.distance_m
+                    self._observe(t_obs, tof, None, None, estimate=False)
+                    self._fed = True
                 sensor_data = True
                 if rec:
                     raw.append(s)
@@ -574,17 +592,22 @@ class RobotService:
         self._last_telemetry_t = now
         if raw:  # recorded after this callback: the state goes out first
             self.loop.call_soon(self._record_samples, raw, self._t_offset)
-        pending = tof is not None or roll is not None
+        pending = roll is not None or self._fed
         if pending and self._pend_since is None:
             self._pend_since = now
         if pending and (cycle_end or now - self._pend_since > self.PENDING_MAX_S):
-            # one observer update per telemetry cycle (its frames may come in several reads)
-            self._pend_tof = self._pend_roll = self._pend_pitch = None
+            # one estimate per telemetry cycle (its frames may come in several reads)
+            self._pend_roll = self._pend_pitch = None
             self._pend_t, self._pend_since = -math.inf, None
-            self._observe(t_max, tof, roll, pitch)
+            self._observe(t_max, None, roll, pitch)
             self._after_estimate(probe if math.isfinite(probe) else None, True)
             return
-        self._pend_tof, self._pend_roll, self._pend_pitch, self._pend_t = tof, roll, pitch, t_max
+        self._pend_roll, self._pend_pitch, self._pend_t = roll, pitch, t_max
+        if roll is not None:  # the modules whose angles are in: their part of the chain now
+            k = 0
+            while k < M and roll[k] == roll[k]:  # NaN != NaN
+                k += 1
+            self.observer.prime(roll, pitch, k)
         if sensor_data:
             self._update_validity()
         if self._force_push:  # a valve change: at once
@@ -596,31 +619,41 @@ class RobotService:
     def _flush_pending(self) -> None:
         """Feed readings still waiting for their cycle's end (no cycle end came)."""
         if self._pend_since is not None and time.monotonic() - self._pend_since > self.PENDING_MAX_S:
-            tof, roll, pitch, t = self._pend_tof, self._pend_roll, self._pend_pitch, self._pend_t
-            self._pend_tof = self._pend_roll = self._pend_pitch = None
+            roll, pitch, t = self._pend_roll, self._pend_pitch, self._pend_t
+            self._pend_roll = self._pend_pitch = None
             self._pend_t, self._pend_since = -math.inf, None
-            self._observe(t, tof, roll, pitch)
+            self._observe(t, None, roll, pitch)
             if self.move is not None and self.mode == "moving":
                 self._control_step()
 
-    def _observe(self, t: float, tof, roll, pitch) -> None:
+    def _observe(self, t: float, tof, roll, pitch, estimate: bool = True) -> None:
+        """Feed the observer (and record exactly what it was fed); with ``estimate``, take its
+        estimate (also when only TOF readings came since the last one)."""
         t = max(t, self._obs_last_t)
         self._obs_last_t = t
-        est = self.observer.update(t, tof, roll, pitch)
-        self.estimate = est
+        est = self.observer.update(t, tof, roll, pitch, estimate=estimate)
         if self.recorder is not None:
             M = self.robot.n_modules
             nan = [None] * M
-            self._record("/observer/input", {
-                "t_s": t, "epoch": self._epoch,
-                "tof_m": nan if tof is None else tof.tolist(),
-                "roll_rad": nan if roll is None else roll.tolist(),
-                "pitch_rad": nan if pitch is None else pitch.tolist()})
-            if self.loop is not None:
-                self.loop.call_soon(self._record_estimate, est)  # after the state went out
-            else:
-                self._record_estimate(est)
+            row = {"t_s": t, "epoch": self._epoch, "estimate": estimate,
+                   "tof_m": nan if tof is None else tof.tolist(),
+                   "roll_rad": nan if roll is None else roll.tolist(),
+                   "pitch_rad": nan if pitch is None else pitch.tolist()}
+            self._record_later(self._record, "/observer/input", row, self.recorder.now_ns())
+        if not estimate:
+            return
+        self._fed = False
+        self.estimate = est
+        if self.recorder is not None:
+            self._record_later(self._record_estimate, est)
         self._update_validity()
+
+    def _record_later(self, fn, *args) -> None:
+        """Record after the state went out (on the loop), or now without one."""
+        if self.loop is not None:
+            self.loop.call_soon(fn, *args)
+        else:
+            fn(*args)
 
     def _update_validity(self) -> None:
         now = time.monotonic()
@@ -744,16 +777,19 @@ class RobotService:
         if not self.clients:
             self._oldest_unsent = math.inf
             return
-        body = json.dumps(self._build_state(), separators=(",", ":"))[:-1]
+        # orjson: the same compact JSON as json.dumps, in a tenth of the time (this is on the
+        # path from the sensor frame to the headsets)
+        body = orjson.dumps(self._build_state(), option=orjson.OPT_SERIALIZE_NUMPY)[:-1]
+        h = orjson.dumps(self.lease.holder)
         holder = self.lease.holder
-        h = json.dumps(holder)
-        mine = f'{body},"lease":{{"holder":{h},"you":true}}}}'
-        other = f'{body},"lease":{{"holder":{h},"you":false}}}}'
+        mine_b = b'%s,"lease":{"holder":%s,"you":true}}' % (body, h)
+        other_b = b'%s,"lease":{"holder":%s,"you":false}}' % (body, h)
+        mine, other = mine_b.decode(), other_b.decode()
         clients = list(self.clients.values())
         oldest, self._oldest_unsent = self._oldest_unsent, math.inf
         if probe_t is not None:
             self.latency.add_probe(probe_t, min(oldest, probe_t), len(clients))
-        mine_f, other_f = text_frame(mine.encode()), text_frame(other.encode())
+        mine_f, other_f = text_frame(mine_b), text_frame(other_b)
         for c in clients:
             if c.session == holder:
                 c.enqueue(mine, is_state=True, probe_t=probe_t, frame=mine_f)
