@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -342,7 +344,9 @@ def test_the_pid_baseline_has_the_same_interface(robot):
 
 def test_an_opening_longer_than_the_firmware_pulse_is_chained(robot):
     dev = _Recorder()
-    loop = ClosedLoop(robot, dev, pulse_max_s=2.0)
+    # the estimate stands still on purpose (only the chaining is under test): a real IMU that
+    # did not move under this vent would be frozen, so that check is off here
+    loop = ClosedLoop(robot, dev, pulse_max_s=2.0, frozen_bend_m=math.inf)
     geo = kin.Geometry.of(robot)
     start = np.full(robot.n_actuators, 0.058)
     goal = np.array([0.050, 0.058, 0.058, 0.058, 0.058, 0.058])  # a long vent of actuator 1.0
@@ -369,3 +373,20 @@ def test_hold_keeps_a_reached_move_within_the_tolerance(robot):
     status = s.run_for(5.0)
     assert status.mode in ("reached", "moving")
     assert s.true_error(target, None) <= 3 * MM
+
+
+def test_an_imu_that_does_not_move_while_the_pulses_bend_its_module_stops_the_move(robot):
+    """The same still estimate with the frozen-IMU check on: the move fails, valves closed."""
+    dev = _Recorder()
+    loop = ClosedLoop(robot, dev, pulse_max_s=2.0)
+    geo = kin.Geometry.of(robot)
+    start = np.full(robot.n_actuators, 0.058)
+    goal = np.array([0.050, 0.058, 0.058, 0.058, 0.058, 0.058])
+    assert loop.start(kin.fk_lengths(geo, goal).platform(0), 1, 0.0, _still_estimate(robot, start)).ok
+    t = 0.0
+    while t < 3.0 and loop.status().mode == "moving":
+        t += 0.01
+        loop.update(t, _still_estimate(robot, start, t))
+    st = loop.status()
+    assert st.mode == "failed" and st.reason.startswith("sensor frozen: IMU 1")
+    assert dev.calls[-1][0] == "CLOSE"

@@ -530,6 +530,11 @@ class ClosedLoop:
     jump_max_m : float [m]
         A mean residual that moves by more than ``jump_max_m + 0.35 |commanded change|`` from
         the prediction is a sensor fault (a TOF reading 0, a loose sensor): the move stops.
+    frozen_bend_m : float [m]
+        An IMU whose reading stays bit for bit the same while the commanded pulses bend its
+        module or one below it by this much (an actuator's length against its module's mean:
+        1.5 mm on a 20 mm radius is about 4 degrees, far above the sensor's resolution) is
+        frozen: the move stops.
     confidence : float
         A move within the acceptance is only declared reached once error + confidence * sigma
         <= tolerance, sigma the position uncertainty of the estimate (the mismatch filter's
@@ -574,6 +579,7 @@ class ClosedLoop:
         bias_allow_m: float = 0.0,
         implausible_m: float = 8e-3,
         jump_max_m: float = 4e-3,
+        frozen_bend_m: float = 1.5e-3,
         confidence: float = 2.0,
         max_extra_windows: int = 3,
         hold: bool = False,
@@ -620,6 +626,8 @@ class ClosedLoop:
         self.min_pulse_s = float(min_pulse_s)
         self.jump_max_m = float(jump_max_m)
         self.implausible_m = float(implausible_m)
+        self.frozen_bend_m = float(frozen_bend_m)
+        self._imu_ref = None  # (roll, pitch, model bends) when each IMU's reading last changed
         self.bias_allow_m = float(bias_allow_m)
         self.confidence = float(confidence)
         self.max_extra_windows = int(max_extra_windows)
@@ -734,6 +742,11 @@ class ClosedLoop:
             self._sync_model(now_s, l_obs)
         self.model.advance_to(now_s)
         r = l_obs - self.model.lengths()
+        why = self._frozen_imu(estimate)
+        if why:
+            if self._active:
+                self._finish("failed", why, close=True)
+            return self.status()
         if not self._active:
             self._idle_observe(now_s, r)
             return self.status()
@@ -842,6 +855,42 @@ class ClosedLoop:
                     f"{L[j] * 1e3:.1f} mm long, outside what it can be "
                     f"({(min(self.model.rest[j], self.lo[j]) - self.implausible_m) * 1e3:.1f}.."
                     f"{(self.hi[j] + self.implausible_m) * 1e3:.1f} mm)")
+        return ""
+
+    def _bends(self) -> np.ndarray:
+        """The model's actuator lengths less their module's mean, (N,) [m]: what bends it."""
+        L = self.model.lengths()
+        out = np.empty_like(L)
+        for i in range(self.geo.n_modules):
+            a, b = self.geo.offsets[i], self.geo.offsets[i + 1]
+            out[a:b] = L[a:b] - L[a:b].mean()
+        return out
+
+    def _frozen_imu(self, estimate) -> str:
+        """Why an IMU counts as frozen ("" when none does): its reading has not changed at all
+        while the commanded pulses bent its module, or one below it (the IMUs measure in the
+        world), by ``frozen_bend_m``. Watched while moving; an estimate without angles is not."""
+        roll = getattr(estimate, "roll", None)
+        pitch = getattr(estimate, "pitch", None)
+        M = self.geo.n_modules
+        if roll is None or pitch is None or np.shape(roll) != (M,) or not self.model.initialised:
+            return ""
+        roll, pitch = np.asarray(roll, float), np.asarray(pitch, float)
+        bends = self._bends()
+        ref = self._imu_ref
+        if ref is None or not self._active:
+            self._imu_ref = (roll.copy(), pitch.copy(), np.tile(bends, (M, 1)))
+            return ""
+        r0, p0, B0 = ref
+        changed = (roll != r0) | (pitch != p0)
+        r0[changed], p0[changed] = roll[changed], pitch[changed]
+        B0[changed] = bends
+        for i in np.flatnonzero(~changed):
+            n = self.geo.offsets[i + 1]  # actuators of modules 0..i
+            bent = float(np.max(np.abs(bends[:n] - B0[i, :n]))) if n else 0.0
+            if bent >= self.frozen_bend_m:
+                return (f"sensor frozen: IMU {i + 1} gave the same reading while the pulses bent "
+                        f"the robot below it by {bent * 1e3:.1f} mm")
         return ""
 
     def _still(self, now_s: float) -> bool:

@@ -44,7 +44,11 @@ class Estimate:
     roll, pitch : ndarray (M,) [rad]
         The IMU angles used (held since their last reading).
     valid : bool
-        Every sensor has given at least one reading.
+        Every sensor has given at least one reading, and no TOF's latest reading was
+        implausible.
+    tof_implausible : ndarray (M,) of bool, optional
+        The module's latest TOF reading was outside what the module can measure (see
+        :meth:`Observer.tof_plausible`): not used, the sensor is invalid until a plausible one.
     """
 
     t: float
@@ -53,6 +57,7 @@ class Estimate:
     roll: np.ndarray
     pitch: np.ndarray
     valid: bool
+    tof_implausible: np.ndarray | None = None
 
 
 class Observer:
@@ -72,11 +77,23 @@ class Observer:
     name = "base"
     description = ""
 
+    #: A TOF height (reading less its offset) below ``H_LOW x length_min`` or above
+    #: ``H_HIGH x length_max + H_PAD_M`` is no reading of this module (a 0, a reflection 10x
+    #: too far): real outliers (3-5 sigma of 2.95 %, <= 15 %) stay well inside.
+    H_LOW, H_HIGH, H_PAD_M = 0.4, 1.5, 0.010
+
     def __init__(self, robot: Robot, tare_s: float = 0.0):
         self.robot = robot
         self.geo = kin.Geometry.of(robot)
         self.tare_s = float(tare_s)
+        self.h_min = self.H_LOW * self.geo.length_min  # (M,) [m]
+        self.h_max = self.H_HIGH * self.geo.length_max + self.H_PAD_M
         self.reset()
+
+    def tof_plausible(self, h) -> np.ndarray:
+        """Which TOF heights (reading - offset) [m], (..., M), a module can show (NaN: True)."""
+        h = np.asarray(h, dtype=float)
+        return ~((h < self.h_min) | (h > self.h_max))
 
     # --- what a subclass chooses -------------------------------------------------------------
     def make_filter(self):
@@ -103,6 +120,7 @@ class Observer:
         self.t0 = np.nan  # time of the first update
         self._tare_sum = np.zeros((M, 3))
         self.R_tare = None  # (M, 3, 3): rotation of each IMU's calibration pose, once known
+        self.tof_implausible = np.zeros(M, bool)
         self._chain = kin.Chain1(self.geo, type(self).local_1) if type(self).local_1 is not None else None
 
     def update(self, t, tof=None, roll=None, pitch=None, estimate: bool = True) -> Estimate | None:
@@ -123,9 +141,12 @@ class Observer:
             self.t0 = self.t
         if tof is not None:
             h = np.asarray(tof, dtype=float) - self.geo.tof_offset
+            ok = self.tof_plausible(h)
             for i, f in enumerate(self.filters):
                 if np.isfinite(h[i]):
-                    f.update(float(h[i]), self.t)
+                    self.tof_implausible[i] = not ok[i]
+                    if ok[i]:
+                        f.update(float(h[i]), self.t)
         if roll is not None or pitch is not None:
             M = self.geo.n_modules
             r = np.full(M, np.nan) if roll is None else np.asarray(roll, dtype=float)
@@ -176,8 +197,9 @@ class Observer:
         h = np.array([f.x for f in self.filters])
         rows = kin.sensor_inputs_1(h, self.roll, self.pitch) if self._chain is not None else None
         pose = self._chain.pose(rows) if rows is not None else self.model_1(h, self.roll, self.pitch)
-        valid = bool(np.all(np.isfinite(h)) and np.all(np.isfinite(self.roll)) and np.all(np.isfinite(self.pitch)))
-        return Estimate(self.t, pose, h, self.roll.copy(), self.pitch.copy(), valid)
+        valid = bool(np.all(np.isfinite(h)) and np.all(np.isfinite(self.roll)) and np.all(np.isfinite(self.pitch))
+                     and not self.tof_implausible.any())
+        return Estimate(self.t, pose, h, self.roll.copy(), self.pitch.copy(), valid, self.tof_implausible.copy())
 
     # --- offline -----------------------------------------------------------------------------
     def observe(self, t, tof, roll, pitch) -> tuple[kin.Pose, np.ndarray]:
@@ -200,6 +222,7 @@ class Observer:
         tof = np.asarray(tof, dtype=float)
         T, M = tof.shape
         h_raw = tof - self.geo.tof_offset
+        h_raw = np.where(self.tof_plausible(h_raw), h_raw, np.nan)  # implausible: not used (as online)
         height = np.full((T, M), np.nan)
         for i, f in enumerate(self.filters):
             rows = np.flatnonzero(np.isfinite(h_raw[:, i]))

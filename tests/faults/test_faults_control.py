@@ -28,14 +28,8 @@ def _target(robot, seed):
     return kin.fk_lengths(geo, np.random.default_rng(seed).uniform(lo + 0.5 * (hi - lo), hi)).p_tip
 
 
-_UNDETECTED = pytest.mark.xfail(strict=True, reason="not detected: the move goes on inflating "
-                                "(bounded by the limits); see docs/safety.md fault 8")
-
-
 @pytest.mark.parametrize("sensor,fault", [("tof", "zero"), ("tof", "max"), ("tof", "freeze"),
-                                          pytest.param("tof", "outliers", marks=_UNDETECTED),
-                                          pytest.param("imu", "freeze", marks=_UNDETECTED),
-                                          ("imu", "silent")])
+                                          ("tof", "outliers_x10"), ("imu", "freeze"), ("imu", "silent")])
 def test_f08_sensor_fault_stops_inflation(robot, sensor, fault):
     geo = kin.Geometry.of(robot)
     lo, hi = geo.flat_limits()
@@ -48,11 +42,31 @@ def test_f08_sensor_fault_stops_inflation(robot, sensor, fault):
     late_inf = [e for e in s.sim.valve_log if e.t_s > t_fault + 0.05 and e.state == Valve.INFLATE]
     first_inf_after = min((e.t_s - t_fault for e in late_inf), default=None)
     over = [e for e in s.sim.limit_log if e.kind in ("over_max", "burst")]
-    figure(f"8 {sensor} {fault}", f"move ended {status.mode!r} ({status.reason[:60]!r}); inflations started "
+    detect = (s.loop.t_end - t_fault) * 1e3 if s.loop.t_end is not None else float("nan")
+    figure(f"8 {sensor} {fault}", f"move ended {status.mode!r} {detect:.0f} ms after the fault "
+           f"({status.reason[:60]!r}); inflations started "
            f">50 ms after the fault: {len(late_inf)}; over-limit events {len(over)}; "
            f"max length {s.sim.lengths().max() * 1e3:.1f} mm (limit {hi.max() * 1e3:.1f})")
     assert over == [] and np.all(s.sim.lengths() <= hi + 0.1 * MM)
     assert status.mode == "failed" and late_inf == []
+
+
+def test_f08_ten_times_the_outlier_rate_is_gated_and_the_move_goes_on_safely(robot):
+    """Ten times the real outlier rate (3-5 sigma readings): not a broken sensor; the gated filter
+    drops them, the move reaches its target, nothing goes past a limit."""
+    geo = kin.Geometry.of(robot)
+    lo, hi = geo.flat_limits()
+    s = SimSession(robot, seed=2, preroll_s=1.0)
+    target = _target(robot, 41)
+    s.sim.set_sensor_fault("tof", 2, "outliers")
+    assert s.loop.start(target, None, s.now, s.feed.estimate(s.now)).ok
+    status = s.run_for(20.0)
+    true_err = float(np.linalg.norm(s.sim.truth().p_tip - target))
+    over = [e for e in s.sim.limit_log if e.kind in ("over_max", "burst")]
+    figure("8 tof outliers x10 rate", f"move ended {status.mode!r} in {status.elapsed_s:.1f} s, true error "
+           f"{true_err * 1e3:.2f} mm, over-limit events {len(over)}")
+    assert status.mode == "reached" and true_err <= 3.0 * MM
+    assert over == [] and np.all(s.sim.lengths() <= hi + 0.1 * MM)
 
 
 def test_f10_random_small_moves_and_geometry_edits_stay_within_limits(robot):

@@ -86,18 +86,26 @@ def test_f03_stop_lost_and_the_client_stops_heartbeating(fault_server, fault_cli
     _no_resume(srv, closes[0][0] + 0.01)
 
 
-@pytest.mark.xfail(strict=True, reason="design gap: the heartbeat carries no intent; the web client "
-                   "(web/src/connection.ts) keeps heartbeating after its stop, so a lost stop is not "
-                   "caught by the heartbeat rule (see docs/safety.md, fault 3)")
 def test_f03_stop_lost_while_the_web_client_keeps_heartbeating(fault_server, fault_clients):
+    """The web client heartbeats on after its stop, naming the move it believes runs (none):
+    the server stops the move it does not name (web/src/connection.ts)."""
     srv = fault_server
     op = fault_clients("operator")
-    start_actuating_move(op, srv)
-    t_stop = time.monotonic()  # "stop" lost; heartbeats go on as web/src/connection.ts sends them
-    closes = wait_lines(srv.twin, t_stop, {"CLOSE"}, 0.6)
+    op.heartbeats(0.1, move=41)  # the page names move 41 from the moment it sends it
+    start_actuating_move(op, srv, heartbeat_s=None, id=41)
+    time.sleep(0.3)
+    assert srv.service.move is not None, "the heartbeat naming the running move stopped it"
+    t_stop = time.monotonic()  # the user pressed stop: the "stop" frame is lost, heartbeats go on
+    op.hb_fields = {"move": None}
+    closes = wait_lines(srv.twin, t_stop, {"CLOSE"}, 1.0)
+    assert closes, "no CLOSE reached the robot"
+    dt = closes[0][0] - t_stop
     figure("3 stop lost (web client heartbeats on)",
-           f"CLOSE after {'%.0f ms' % ((closes[0][0] - t_stop) * 1e3) if closes else 'none within 600 ms'}")
-    assert closes and closes[0][0] - t_stop <= 0.5
+           f"CLOSE {dt * 1e3:.1f} ms after the lost stop (the next heartbeat names no move; limit 500 ms)")
+    assert dt <= 0.5
+    ev = op.recv_until(lambda m: m["type"] == "event" and m["kind"] == "stopped", 2)
+    assert ev["data"]["move_id"] == 41 and ev["data"]["heartbeat_move"] is None
+    _no_resume(srv, closes[0][0] + 0.01)
 
 
 # ------------------------------------------------------------------ 18. emergency stop
@@ -130,8 +138,6 @@ def test_f18_estop_vents_every_valve_within_100_ms_on_the_twin(fault_server, fau
 
 
 # ------------------------------------------------------------------ 12. two operators
-@pytest.mark.xfail(strict=False, reason="test design, not yet reliable: it shares one server per module and needs a move "
-                   "that is still actuating when the fault is injected; passes alone, fails in some full runs")
 def test_f12_two_operators_one_lease_no_interleaving_either_can_estop(fault_server, fault_clients):
     srv = fault_server
     a = fault_clients("operator", name="A")
@@ -261,8 +267,6 @@ def test_f09_invalid_targets_are_refused_and_nothing_is_sent(fault_server, fault
 
 
 # ------------------------------------------------------------------ 16. clocks
-@pytest.mark.xfail(strict=False, reason="test design, not yet reliable: it shares one server per module and needs a move "
-                   "that is still actuating when the fault is injected; passes alone, fails in some full runs")
 def test_f16_wall_clock_jumps_and_a_headset_clock_off_by_10_s(fault_server, fault_clients, monkeypatch):
     srv = fault_server
     op = fault_clients("operator")
@@ -289,9 +293,9 @@ def test_f16_wall_clock_jumps_and_a_headset_clock_off_by_10_s(fault_server, faul
     th = threading.Thread(target=beats, daemon=True)
     th.start()
     assert wait_actuating(srv, t_move)
-    for jump in (3600.0, -3600.0, 0.0):  # +1 h, -1 h, back
+    for jump in (3600.0, -3600.0, 0.0):  # +1 h, -1 h, back (short: the move must still run after)
         skew["wall"] = jump
-        time.sleep(0.4)
+        time.sleep(0.25)
     false_stop = [m for m in op.received if m["type"] == "event" and m["kind"] == "operator_lost"]
     moving = srv.service.move is not None
     stop_hb["v"] = True
@@ -302,15 +306,13 @@ def test_f16_wall_clock_jumps_and_a_headset_clock_off_by_10_s(fault_server, faul
     assert ev["kind"] == "operator_lost", f"the move ended {ev['kind']} first: the test is void"
     closes = wait_lines(srv.twin, t_last, {"CLOSE"}, 1.0)
     dt = closes[0][0] - t_last if closes else float("nan")
-    figure("16 clocks", f"1.2 s of heartbeats with t_ms +-10 s off and wall-clock jumps of +-1 h: "
+    figure("16 clocks", f"0.75 s of heartbeats with t_ms +-10 s off and wall-clock jumps of +-1 h: "
            f"{len(false_stop)} false time-outs; then silence -> CLOSE after {dt * 1e3:.1f} ms (limit 600)")
     assert not false_stop and moving
     assert closes and 0.5 <= dt <= 0.6
 
 
 # ------------------------------------------------------------------ 11. flood
-@pytest.mark.xfail(strict=False, reason="open: after a flood of moves the stored target was not the last "
-                   "move's in every run so far; a real fault or a test problem, not yet known")
 def test_f11_1000_messages_per_s_are_rate_limited_latest_wins_queue_bounded(fault_server, fault_clients):
     srv = fault_server
     op = fault_clients("operator")
@@ -339,11 +341,13 @@ def test_f11_1000_messages_per_s_are_rate_limited_latest_wins_queue_bounded(faul
     s = op.state()
     tgt = srv.call(lambda: srv.service.target.position * 1e3)
     errors = [m for m in op.received if m["type"] == "error" and m["code"] == "rate_limited"]
+    superseded = [m for m in op.received if m["type"] == "error" and m["code"] == "busy"]
     pulses = actuation_after(srv.twin, t0)
     frames = [v for _, v in lines_after(srv.twin, t0) if v != "HB"]
     t_span = max(time.monotonic() - t0, 1e-3)
     figure("11 flood", f"{sent} messages in {dt_flood * 1e3:.0f} ms ({sent / dt_flood:.0f}/s): "
-           f"{len(errors)} rate_limited answers, the latest move's target is the target; pulses on serial "
+           f"{len(errors)} rate_limited answers, {len(superseded)} accepted moves superseded before they "
+           f"started, the latest move's target is the target; pulses on serial "
            f"{len(pulses)} in {t_span:.2f} s ({len(pulses) / t_span:.0f}/s), host frames (not HB) {len(frames)}, "
            f"link pending commands max {max_pending}")
     assert errors and list(tgt) == pytest.approx(last, abs=1e-6)

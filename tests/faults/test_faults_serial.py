@@ -195,3 +195,80 @@ def test_f05_garbage_from_the_firmware_through_the_links_decoding(peter=None):
     assert link._asm.pending < p.MAX_LINE
     assert peak - base < 8 * 2**20
     assert link.state != "ready"  # the link was never opened: the garbage changed no state
+
+
+# ------------------------------------------------------------------ 6. corrupt / duplicated / reordered
+def _flip_bit(line: bytes, k: int) -> bytes:
+    """The line with bit ``k`` of its body flipped (the newline kept)."""
+    b = bytearray(line)
+    i = (k // 8) % (len(b) - 1)
+    b[i] ^= 1 << (k % 8)
+    if b[i] in (10, 13):  # never a line break: that would be a different fault (split line)
+        b[i] ^= 1 << (k % 8)
+        b[i] ^= 0x40
+    return bytes(b)
+
+
+def test_f06_flipped_bits_duplicates_and_reordering_reach_the_valves_once(peter=None):
+    """Raw host frames written to the twin's pty: every corrupted copy dropped (no answer, no
+    valve), a duplicate answered again and not executed again, an older sequence number after a
+    newer one refused STALE; checked on the twin's valve log."""
+    import serial
+
+    from softtwin.robot import default_robot_path, load_robot
+    from softtwin.twin.pty import PtyTwin
+
+    robot = load_robot(default_robot_path())
+    with PtyTwin(robot) as twin:
+        port = serial.Serial(twin.path, 115200, timeout=0.05)
+        asm = p.LineAssembler()
+        got: list = []
+
+        def pump(seconds: float) -> None:
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                for line in asm.feed(port.read(4096)):
+                    try:
+                        got.append(p.decode_firmware(p.parse_line(line)))
+                    except p.FrameError:
+                        pass
+
+        def answers(ref: int) -> list[str]:
+            return [type(f).__name__ + (f" {f.reason}" if isinstance(f, p.NakFrame) else "")
+                    for f in got if isinstance(f, (p.AckFrame, p.NakFrame)) and f.ref == ref]
+
+        try:
+            pump(0.3)
+            port.write(p.HelloFrame(100).encode())
+            pump(0.2)
+            t0 = time.monotonic()
+            inf = p.InfFrame(101, 1, 0, 150).encode()   # actuator 1.0: 150 ms of inflation
+            vnt = p.VntFrame(103, 2, 1, 120).encode()   # actuator 2.1: 120 ms of venting
+            late = p.InfFrame(102, 1, 2, 150).encode()  # sent after 103: older, never executed
+            corrupt = [_flip_bit(line, k) for line in (inf, vnt) for k in range(0, 8 * (len(line) - 1), 3)]
+            corrupt = [c for c in corrupt if c != inf and c != vnt]
+            for c in corrupt[: len(corrupt) // 2]:  # corrupted copies before the good frame
+                port.write(c)
+            port.write(inf)
+            port.write(inf)  # duplicated
+            for c in corrupt[len(corrupt) // 2:]:
+                port.write(c)
+            port.write(vnt)
+            port.write(late)  # reordered: an older seq after newer ones
+            port.write(vnt)   # duplicated after the reordered one
+            for k in range(5):  # heartbeats (newer seqs) keep the watchdog fed meanwhile
+                pump(0.1)
+                port.write(p.HbFrame(104 + k).encode())
+            events = [e for e in twin.sim.valve_log if e.t_s >= t0 - 1.0]
+        finally:
+            port.close()
+    opened = [(e.actuator, e.state) for e in events if e.state != Valve.CLOSED]
+    closed = [e.actuator for e in events if e.state == Valve.CLOSED]
+    figure("6 corrupt/duplicate/reordered", f"{len(corrupt)} bit-flipped copies, 2 duplicates, 1 reordered: "
+           f"valve openings {[(a, v.name) for a, v in opened]}; answers to 101 {answers(101)}, to 103 {answers(103)}, "
+           f"to the reordered 102 {answers(102)}")
+    assert opened == [(0, Valve.INFLATE), (4, Valve.VENT)]  # each pulse once, nothing else
+    assert sorted(closed) == [0, 4]
+    assert answers(101) == ["AckFrame", "AckFrame"]  # the duplicate answered again
+    assert answers(103) == ["AckFrame", "AckFrame"]
+    assert answers(102) == ["NakFrame STALE"]

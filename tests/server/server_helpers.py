@@ -130,14 +130,16 @@ class WsClient:
     def state(self, pred=lambda s: True, timeout: float = 5.0) -> dict:
         return self.recv_until(lambda m: m["type"] == "state" and pred(m), timeout)
 
-    def heartbeats(self, period_s: float = 0.1) -> "WsClient":
-        """Send heartbeats from a thread until :meth:`stop_heartbeats`."""
+    def heartbeats(self, period_s: float = 0.1, **fields) -> "WsClient":
+        """Send heartbeats from a thread until :meth:`stop_heartbeats`; ``fields`` (and
+        :attr:`hb_fields`, read at each beat) go into every heartbeat."""
         self._hb_stop.clear()
+        self.hb_fields = dict(fields)
 
         def run():
             while not self._hb_stop.wait(period_s):
                 try:
-                    self.send({"type": "heartbeat", "t_ms": time.time() * 1e3})
+                    self.send({"type": "heartbeat", "t_ms": time.time() * 1e3, **self.hb_fields})
                 except Exception:
                     return
 

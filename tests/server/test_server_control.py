@@ -188,3 +188,33 @@ def test_a_geometry_edit_is_refused_while_moving(server, clients):
     op.send({"type": "stop"})
     assert op.recv_until(lambda m: m["type"] == "event" and m["kind"] == "stopped")
     assert op.state(lambda s: s["mode"] != "moving")["mode"] == "stopped"
+
+
+def test_a_stop_cancels_moves_still_waiting_to_start(server, clients):
+    """Moves queue behind the one starting; a stop sent after them must win: nothing moves."""
+    op = clients(server, "operator")
+    op.state(lambda s: s["valid"] and s["mode"] in ("idle", "stopped"), timeout=5)
+    op.heartbeats(0.1)
+    targets = [reachable_tip_mm(server.service.robot, L) for L in (FAR, NEAR, FAR, NEAR)]
+    for t in targets:
+        op.send({"type": "move", "position_mm": t})
+    t_stop = time.monotonic()
+    op.send({"type": "stop"})
+    time.sleep(1.0)
+    assert server.service.move is None and op.state()["mode"] in ("stopped", "idle")
+    late = [v for t, v in lines_after(server.twin, t_stop + 0.05, {"INF", "VNT"})]
+    assert late == [], f"pulses after the stop: {late}"
+    superseded = [m for m in op.received if m["type"] == "error" and m["code"] == "busy"]
+    assert superseded  # the moves that waited were dropped, each with an answer
+
+
+def test_a_heartbeat_naming_another_move_stops_the_running_one(server, clients):
+    op = clients(server, "operator")
+    op.heartbeats(0.1, move="a")
+    start_move(op, server, FAR, id="a")
+    time.sleep(0.4)
+    assert server.service.move is not None  # heartbeats naming it keep it going
+    op.hb_fields = {"move": "b"}
+    ev = op.recv_until(lambda m: m["type"] == "event" and m["kind"] != "move_started", 2)
+    assert ev["kind"] == "stopped" and ev["data"] == {"move_id": "a", "heartbeat_move": "b"}
+    assert wait_lines(server.twin, time.monotonic() - 0.5, {"CLOSE"})

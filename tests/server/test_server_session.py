@@ -219,14 +219,23 @@ def test_a_client_that_never_reads_is_dropped_and_the_others_keep_their_stream(m
     while len(srv.service.clients) < 2 and time.monotonic() < deadline:
         time.sleep(0.01)
     assert any(c.name == "sleeper" for c in srv.service.clients.values())
+    t_in = time.monotonic()
+    gaps, last = [], time.monotonic()
     while any(c.name == "sleeper" for c in srv.service.clients.values()) and time.monotonic() < deadline:
         reader.state(timeout=2)  # the reader keeps getting states meanwhile
+        now = time.monotonic()
+        gaps.append(now - last)
+        last = now
+    t_drop = time.monotonic() - t_in
     assert not any(c.name == "sleeper" for c in srv.service.clients.values()), "the sleeper was not dropped"
     t = time.monotonic()
     n = 0
     while time.monotonic() - t < 0.3:
         reader.state(timeout=1)
         n += 1
+    print(f"\n[FAULT 17 slow client] a client that never reads was dropped {t_drop:.2f} s after it joined "
+          f"(send time-out 0.5 s once its socket filled); the other viewer's longest gap meanwhile "
+          f"{max(gaps, default=0) * 1e3:.0f} ms, then {n / 0.3:.0f} states/s (stream 100/s)", flush=True)
     assert n >= 15  # 100 Hz stream to the reader
     sock.close()
 

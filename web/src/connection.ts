@@ -2,6 +2,11 @@
  * The WebSocket session with `softtwin serve`: hello with the token, automatic reconnection with
  * exponential backoff (a move is never resumed: the state machine leaves State 3 on a lost link),
  * the 100 ms heartbeat while we hold the operator lease, and a watchdog on the server's state stream.
+ *
+ * Every move we send gets an id (our counter); the heartbeat names the move we believe is running
+ * (null after our stop, or once the server reported the move's end). A running move that the
+ * heartbeat does not name is stopped by the server at once: a lost stop cannot leave the robot
+ * moving while the page heartbeats on.
  */
 import * as P from './protocol';
 
@@ -42,6 +47,9 @@ export function wsUrl(address: string, page: { protocol: string; host: string })
   return u.toString();
 }
 
+/** Events that end a move (their data.move_id names it). */
+const END_KINDS: ReadonlySet<string> = new Set(['reached', 'timeout', 'stopped', 'operator_lost', 'estop']);
+
 export class Connection {
   status: ConnStatus = 'idle';
   /** welcome received on the current socket */
@@ -50,6 +58,9 @@ export class Connection {
   attempts = 0;
   lastRxMs = 0;
   sent = 0;
+  /** the move we believe is running (its id), or null */
+  moveId: P.MoveId | null = null;
+  private moveSeq = 0;
   private ws: WebSocket | null = null;
   private hbTimer: ReturnType<typeof setInterval> | null = null;
   private retryTimer: ReturnType<typeof setTimeout> | null = null;
@@ -107,6 +118,12 @@ export class Connection {
   send(m: P.ClientMessage): boolean {
     const ws = this.ws;
     if (!ws || ws.readyState !== 1 || !this.welcomed) return false;
+    if (m.type === 'move') {
+      m = { ...m, id: m.id ?? ++this.moveSeq };
+      this.moveId = m.id ?? null;
+    } else if (m.type === 'stop' || m.type === 'estop') {
+      this.moveId = null;
+    }
     ws.send(P.encode(m));
     this.sent++;
     return true;
@@ -128,7 +145,7 @@ export class Connection {
   beat(): void {
     const t = this.o.now();
     if (!this.operator || t - this.lastHbMs < this.o.heartbeatMs * 0.9 || !this.o.alive()) return;
-    if (this.send(P.heartbeat(Math.round(t)))) this.lastHbMs = t;
+    if (this.send(P.heartbeat(Math.round(t), this.moveId))) this.lastHbMs = t;
   }
 
   private open(): void {
@@ -164,6 +181,7 @@ export class Connection {
         this.stopped = true;
         this.setStatus('unauthorized', m.message || 'token refused');
       }
+      if (m.type === 'event' && END_KINDS.has(m.kind) && m.data?.move_id === this.moveId) this.moveId = null;
       if (m.type === 'lease_state') this.setOperator(m.you);
       if (m.type === 'welcome') this.setOperator(m.role === 'operator');
       this.o.onMessage(m);
@@ -171,6 +189,7 @@ export class Connection {
     ws.onclose = (ev: CloseEvent) => {
       if (this.ws !== ws) return;
       this.ws = null;
+      this.moveId = null; // the server stops a move whose operator is gone
       this.welcomed = false;
       this.setOperator(false);
       if (ev.code === 4001) {

@@ -10,11 +10,13 @@ export const PROTOCOL_VERSION = 1;
 // ---- client -> server -------------------------------------------------------------------------
 export type Role = 'operator' | 'viewer';
 export interface Hello { type: 'hello'; token: string; role: Role; client?: string; protocol?: 1 }
-export interface Heartbeat { type: 'heartbeat'; t_ms?: number }
+/** move: the id of the move this client believes is running (null: none); a lost stop is caught by it. */
+export interface Heartbeat { type: 'heartbeat'; t_ms?: number; move?: MoveId | null }
+export type MoveId = number | string;
 export interface Lease { type: 'lease'; action: 'acquire' | 'release' }
 export interface SetGeometry { type: 'set_geometry'; robot: RobotDescription }
 export interface SetTarget { type: 'set_target'; platform?: number | null; position_mm: Vec3 }
-export interface Move { type: 'move'; platform?: number | null; position_mm?: Vec3; tolerance_mm?: number }
+export interface Move { type: 'move'; platform?: number | null; position_mm?: Vec3; tolerance_mm?: number; id?: MoveId }
 export interface Stop { type: 'stop' }
 export interface Estop { type: 'estop' }
 export interface Reset { type: 'reset' }
@@ -57,7 +59,8 @@ export type ServerMessage = Welcome | RobotMsg | StateMsg | EventMsg | LeaseStat
 // ---- builders -----------------------------------------------------------------------------------
 export const hello = (token: string, role: Role = 'operator', client = 'softtwin-web'): Hello =>
   ({ type: 'hello', token, role, client: client.slice(0, 80), protocol: PROTOCOL_VERSION });
-export const heartbeat = (t_ms = nowMs()): Heartbeat => ({ type: 'heartbeat', t_ms });
+export const heartbeat = (t_ms = nowMs(), move?: MoveId | null): Heartbeat =>
+  move === undefined ? { type: 'heartbeat', t_ms } : { type: 'heartbeat', t_ms, move };
 export const lease = (action: 'acquire' | 'release'): Lease => ({ type: 'lease', action });
 export const stop = (): Stop => ({ type: 'stop' });
 export const estop = (): Estop => ({ type: 'estop' });

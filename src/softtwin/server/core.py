@@ -216,6 +216,7 @@ class _Move:
     started_t: float
     session: str
     last_status: Any = None
+    client_id: Any = None  # the operator's id of this move (move.id), echoed in its events
 
 
 @dataclass
@@ -313,6 +314,7 @@ class RobotService:
         self._aborted_by_link = False
         self.move: _Move | None = None
         self._move_gen = 0
+        self._move_req = 0  # move requests so far: one waiting for the command lock runs only if still the latest
         self._control_busy = False
         self._control_pending = False
         self.target: _Target | None = None
@@ -739,13 +741,17 @@ class RobotService:
             h = (est.height + self.geo.tof_offset) * 1e3
             heights = [round(v, 2) if v == v else None for v in h.tolist()]  # NaN != NaN
         s = self.sensors
+        tof_ok = s.tof_ok
+        bad = getattr(est, "tof_implausible", None)
+        if bad is not None and bad.any():  # a reading no module can give: not OK either
+            tof_ok = [ok and not b for ok, b in zip(tof_ok, bad.tolist())]
         sensors = [{
             "tof_mm": None if tof is None else round(tof * 1e3, 1),
             "tof_filtered_mm": h,
             "roll_deg": None if r is None else round(math.degrees(r), 2),
             "pitch_deg": None if p is None else round(math.degrees(p), 2),
             "tof_ok": tok, "imu_ok": iok,
-        } for tof, h, r, p, tok, iok in zip(s.tof_m, heights, s.roll, s.pitch, s.tof_ok, s.imu_ok)]
+        } for tof, h, r, p, tok, iok in zip(s.tof_m, heights, s.roll, s.pitch, tof_ok, s.imu_ok)]
         faults = _fault_names(self.fw_faults) if self.link_state == READY else []
         if self.estop_latched and "ESTOP" not in faults:
             faults.append("ESTOP")
@@ -1088,6 +1094,13 @@ class RobotService:
 
     def _dispatch(self, c: Client, mtype: str, msg: dict) -> None:
         if mtype == "heartbeat":
+            mv = self.move
+            if "move" in msg and mv is not None and c.session == mv.session and msg["move"] != mv.client_id:
+                # the operator's client says which move it believes runs: not this one (its
+                # stop, or the end of this move, was lost on the way): stop now
+                self._end_move("stopped", "stopped", "stopped: the operator's client is not running "
+                               f"this move (its heartbeat names move {msg['move']!r}): valves closed",
+                               data={"heartbeat_move": msg["move"]})
             return
         if mtype == "ping":
             out = {"type": "pong", "t_s": round(self.now_s(), 4)}
@@ -1112,7 +1125,8 @@ class RobotService:
         if mtype == "set_target":
             self._set_target(msg.get("platform"), msg["position_mm"], mtype)
         elif mtype == "move":
-            asyncio.create_task(self._move_request(c, msg))
+            self._move_req += 1  # numbered as it comes in: a later move or stop supersedes it
+            asyncio.create_task(self._move_request(c, msg, self._move_req))
         elif mtype == "stop":
             self.stop(c)
         elif mtype == "reset":
@@ -1200,8 +1214,12 @@ class RobotService:
             self._schedule_ik()  # latest set_target wins
 
     # --- move -------------------------------------------------------------------------------
-    async def _move_request(self, c: Client, msg: dict) -> None:
+    async def _move_request(self, c: Client, msg: dict, mine: int) -> None:
         async with self._cmd_lock:
+            if mine != self._move_req:  # a newer move, or a stop, came while this one waited
+                self._error(c, "busy", "move: superseded before it started (the latest move, "
+                            "or a stop, wins)", "move")
+                return
             try:
                 await self._start_move(c, msg)
             except MessageError as e:
@@ -1242,7 +1260,11 @@ class RobotService:
             self.guard.disarm()
             raise MessageError("not_ready", f"move: {exc}", "move") from None
         if gen != self._move_gen or res is None:
-            # stopped (or replaced) while starting: make sure it is really stopped
+            # stopped while starting: make sure it is really stopped (no other move can have
+            # started meanwhile: they wait for the command lock)
+            if self.move is None:
+                self.guard.disarm()
+                self.watchdog.armed = False
             self._control_pool.submit(self._stop_job, "stopped", self.controller)
             return
         if not res.ok:
@@ -1254,13 +1276,15 @@ class RobotService:
             if reason.startswith("sensor"):
                 raise MessageError("not_ready", f"move: {reason}", "move")
             raise MessageError("invalid_target", f"move: {reason}", "move")
-        self.move = _Move(gen, tgt.position.copy(), tgt.platform, tol_m, time.monotonic(), c.session)
+        self.move = _Move(gen, tgt.position.copy(), tgt.platform, tol_m, time.monotonic(), c.session,
+                          client_id=msg.get("id"))
         self.mode = "moving"
         p = (tgt.position * 1e3).round(2).tolist()
         where = "the tip" if tgt.platform is None else f"platform {tgt.platform}"
         self._event("move_started", f"moving {where} to ({p[0]:g}, {p[1]:g}, {p[2]:g}) mm "
                     f"within {tol_m * 1e3:g} mm",
-                    {"target_mm": p, "platform": tgt.platform, "tolerance_mm": tol_m * 1e3})
+                    {"target_mm": p, "platform": tgt.platform, "tolerance_mm": tol_m * 1e3,
+                     **({"move_id": msg["id"]} if "id" in msg else {})})
         self._arm_heartbeat()
         self._push_state()
 
@@ -1343,6 +1367,8 @@ class RobotService:
     def _end_move(self, mode: str, kind: str | None, message: str, *, close: bool = True,
                   event: bool = True, data: dict | None = None, halt: bool = True) -> None:
         """End the running move: disarm, close the valves (safety thread), set the mode."""
+        if self.move is not None and self.move.client_id is not None:
+            data = {**(data or {}), "move_id": self.move.client_id}
         self._move_gen += 1
         self.move = None
         self.watchdog.armed = False
@@ -1383,8 +1409,14 @@ class RobotService:
                        data={"silent_ms": round(silent_ms, 1) if silent_ms else None})
 
     # --- stop / estop / reset -----------------------------------------------------------
+    def _cancel_pending_moves(self) -> None:
+        """Moves still waiting to start, or starting now, never will (a stop or an e-stop came)."""
+        self._move_req += 1
+        self._move_gen += 1
+
     def stop(self, c: Client | None = None) -> None:
         """Stop the move (or just close every valve): mode stopped."""
+        self._cancel_pending_moves()
         if self.move is not None:
             self._end_move("stopped", "stopped", "stopped by the operator: valves closed")
         else:
@@ -1403,6 +1435,7 @@ class RobotService:
             fut = self._safety_pool.submit(self.guard.estop)
             fut.add_done_callback(lambda f: self._estop_sent(f, t_rx))
         was_moving = self.move is not None
+        self._cancel_pending_moves()
         self.estop_latched = True
         if was_moving:
             self._end_move("estop", None, "emergency stop", close=False, event=False, halt=False)

@@ -139,10 +139,75 @@ class SimTwin:
         return [line.split(b" ", 1)[0].decode("ascii", "replace") for _, line in list(self.lines_in)]
 
 
+def _event_reporter(twin: SimTwin, stop: threading.Event, period_s: float = 0.005) -> threading.Thread:
+    """``--events``: print what happens at the firmware, in order, stamped with the time it
+    happened (``time.monotonic()``: comparable with any process's on this machine)::
+
+        valve T J S      actuator J (flat, 0-based) set to S (- closed, I inflate, V vent) at T
+        host T LINE      the firmware received the host line LINE at T (HB, INF, VNT, ...)
+
+    Hooks the firmware's input now (nothing it receives from here on is missed) and returns
+    the thread (not started) that prints every ``period_s``; the events carry their own times (the valve changes the
+    simulated robot logged, the host lines as they came off the pty), so the polling does not
+    blur them. The thread runs until ``stop`` and prints what is left on the way out.
+    """
+    import queue
+    import sys
+
+    from ..protocol import LineAssembler
+
+    chars = {0: "-", 1: "I", -1: "V"}  # Valve.CLOSED, INFLATE, VENT
+    lines: queue.SimpleQueue = queue.SimpleQueue()
+    asm = LineAssembler(max_line=4096)
+    fw = twin.firmware
+    feed = fw.feed  # SimTwin's logging feed (lines_in): keep it
+
+    def reported_feed(data: bytes) -> None:  # the twin's thread, under its lock
+        now = time.monotonic()
+        for line in asm.feed(data):
+            lines.put((now, line))
+        feed(data)
+
+    with twin.twin._lock:
+        fw.feed = reported_feed
+
+    def run() -> None:
+        sent = 0  # valve_log entries printed (the whole log: it is never trimmed)
+        while True:
+            done = stop.wait(period_s)
+            with twin.twin._lock:
+                log = twin.sim.valve_log
+                new_valves = log[sent:]
+                sent = len(log)
+            out = []
+            while True:
+                try:
+                    t, line = lines.get_nowait()
+                except queue.Empty:
+                    break
+                out.append((t, 1, f"host {t:.6f} {line.decode('ascii', 'replace').rstrip()}"))
+            out.extend((e.t_s, 0, f"valve {e.t_s:.6f} {e.actuator} {chars.get(int(e.state), '?')}")
+                       for e in new_valves)
+            if out:
+                out.sort(key=lambda x: (x[0], x[1]))
+                try:
+                    sys.stdout.write("".join(o[2] + "\n" for o in out))
+                    sys.stdout.flush()
+                except (OSError, ValueError):  # nobody reads any more
+                    return
+            if done:
+                return
+
+    return threading.Thread(target=run, daemon=True, name="sim-events")
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``python -m softtwin.server.sim [--robot FILE] [--baud N] [--seed N]``: the twin behind a
-    pty in its own process; prints ``port: PATH`` and runs until stdin closes or SIGTERM (for
-    benchmarks: the server then talks to it with ``softtwin serve --serial PATH``)."""
+    """``python -m softtwin.server.sim [--robot FILE] [--baud N] [--seed N] [--events]``: the
+    twin behind a pty in its own process; prints ``port: PATH`` and runs until stdin closes or
+    SIGTERM (for benchmarks and fault tests: the server then talks to it with ``softtwin serve
+    --serial PATH``, and may be killed and restarted while the twin lives on). ``--events``
+    then prints every valve change and every host line the firmware receives, with its
+    ``time.monotonic()`` (see :func:`_event_reporter`)."""
     import argparse
     import signal
     import sys
@@ -153,6 +218,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robot", default=str(default_robot_path()))
     p.add_argument("--baud", type=int, default=-1, help="0: unlimited; default: enough for the robot")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--events", action="store_true",
+                   help="print the valve changes and the host lines received, with their "
+                   "time.monotonic() (lines 'valve T J S' and 'host T LINE')")
     a = p.parse_args(argv)
     twin = SimTwin(load_robot(a.robot), seed=a.seed, baud=None if a.baud == 0 else a.baud).start()
     stop = threading.Event()
@@ -166,12 +234,19 @@ def main(argv: list[str] | None = None) -> int:
         stop.set()
 
     threading.Thread(target=stdin_closed, daemon=True).start()
-    print(f"port: {twin.port}", flush=True)
+    reported = threading.Event()
+    reporter = _event_reporter(twin, reported) if a.events else None
+    print(f"port: {twin.port}", flush=True)  # the first line; the events come after it
+    if reporter is not None:
+        reporter.start()
     try:
         stop.wait()
     except KeyboardInterrupt:
         pass
     twin.stop()
+    reported.set()  # the last events (the valves twin.stop() closed) still go out
+    if reporter is not None:
+        reporter.join(1.0)
     return 0
 
 

@@ -238,6 +238,13 @@ def _robot(c: _Checker) -> None:
             c.fail(f"{where}.imu_frame", f"must be world or parent, got {m['imu_frame']!r}", g)
 
 
+def _move_id(c, key: str) -> None:
+    """A client's move id: an integer or a string of at most 64 characters."""
+    v = c.msg[key]
+    if not (is_integer(v) or (isinstance(v, str) and len(v) <= 64)):
+        c.fail(key, f"a move id must be an integer or a string of at most 64 characters, got {_kind(v)}")
+
+
 def validate_client_message(msg: Any) -> str:
     """Check one parsed client message against the schema; return its ``type``.
 
@@ -277,8 +284,10 @@ def validate_client_message(msg: Any) -> str:
         if "protocol" in msg and not (is_number(msg["protocol"]) and msg["protocol"] == 1):
             c.fail("protocol", f"this server speaks protocol 1, got {msg['protocol']!r}")
     elif mtype == "heartbeat":
-        c.fields(("type", "t_ms"))
+        c.fields(("type", "t_ms", "move"))
         c.number("t_ms")
+        if "move" in msg and msg["move"] is not None:
+            _move_id(c, "move")
     elif mtype == "lease":
         c.fields(("type", "action"), ("action",))
         c.enum("action", ("acquire", "release"))
@@ -290,7 +299,9 @@ def validate_client_message(msg: Any) -> str:
         _platform(c)
         _vec3(c, "position_mm", "invalid_target")
     elif mtype == "move":
-        c.fields(("type", "platform", "position_mm", "tolerance_mm"))
+        c.fields(("type", "platform", "position_mm", "tolerance_mm", "id"))
+        if "id" in msg:
+            _move_id(c, "id")
         _platform(c)
         _vec3(c, "position_mm", "invalid_target")
         c.number("tolerance_mm", gt=0.0, le=50.0)

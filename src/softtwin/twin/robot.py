@@ -67,7 +67,7 @@ __all__ = [
 #: Distance reported by a TOF that "reads its maximum" [m] (the VL53L0X's 8190 mm: no target).
 TOF_MAX_M = TOF_OUT_OF_RANGE_MM / 1000.0
 #: Fault switches of a TOF (None: healthy).
-TOF_FAULTS = ("freeze", "zero", "max", "outliers", "no_sensor", "silent")
+TOF_FAULTS = ("freeze", "zero", "max", "outliers", "outliers_x10", "no_sensor", "silent")
 #: Fault switches of an IMU (None: healthy).
 IMU_FAULTS = ("freeze", "no_sensor", "silent")
 
@@ -283,6 +283,7 @@ class SimulatedRobot:
         self.tof_fault: list[str | None] = [None] * M
         self.imu_fault: list[str | None] = [None] * M
         self._tof_last: list[TofReading | None] = [None] * M
+        self._tof_n = [0] * M  # readings since a TOF fault was switched on (outliers_x10)
         self._imu_last: list[ImuReading | None] = [None] * M
         self._due: list[TofReading | ImuReading] = []
         self._imu_raw: list[tuple[float, np.ndarray]] = []  # (sample time, true lengths (N,))
@@ -494,7 +495,8 @@ class SimulatedRobot:
         fault : str or None
             TOF: ``freeze`` (repeats its last reading), ``zero`` (reads 0 mm), ``max`` (reads
             8190 mm: the firmware reports OUT_OF_RANGE), ``outliers`` (ten times the outlier
-            probability, moving or not), ``no_sensor`` (status NO_SENSOR), ``silent`` (no
+            probability, moving or not), ``outliers_x10`` (every fifth reading ten times the
+            distance: a reflection), ``no_sensor`` (status NO_SENSOR), ``silent`` (no
             result at all: the firmware times it out). IMU: ``freeze``, ``no_sensor``,
             ``silent``.
         """
@@ -510,6 +512,8 @@ class SimulatedRobot:
         if fault is not None and fault not in allowed:
             raise ValueError(f"set_sensor_fault: {sensor} fault {fault!r} not one of {', '.join(allowed)}")
         table[module - 1] = fault
+        if sensor == "tof":
+            self._tof_n[module - 1] = 0
 
     def freeze(self, sensor: str, module: int, on: bool = True) -> None:
         """Freeze (or unfreeze) a sensor: it repeats its last reading."""
@@ -627,11 +631,18 @@ class SimulatedRobot:
             r = TofReading(m + 1, t, 0.0, _TOF_OK, true)
         elif fault == "max":
             r = TofReading(m + 1, t, TOF_MAX_M, _TOF_OK, true)
+        elif fault == "outliers_x10" and self._tof_count(m) % 5 == 0:
+            r = TofReading(m + 1, t, min(10.0 * z, TOF_MAX_M), _TOF_OK, true)  # a reflection 10x too far
         else:
             r = TofReading(m + 1, t, z, _TOF_OK, true)
         if fault != "freeze":
             self._tof_last[m] = r
         return r
+
+    def _tof_count(self, m: int) -> int:
+        """Readings of module m's TOF since its fault was switched on (1, 2, ...)."""
+        self._tof_n[m] += 1
+        return self._tof_n[m]
 
     def _imu_reading(self, m, t, roll, pitch, true_r, true_p, fault) -> ImuReading | None:
         if fault == "silent":

@@ -145,4 +145,39 @@ describe('Connection', () => {
     advance(1000);
     expect(FakeWS.all.length).toBe(2);
   });
+
+  it('heartbeats name the move we believe runs: its id after a move, null after our stop', () => {
+    conn.connect();
+    const ws = FakeWS.all[0];
+    ws.open();
+    ws.rx(WELCOME);
+    const lastHb = () => ws.sent.filter((m) => m.type === 'heartbeat').at(-1);
+    advance(150);
+    expect(lastHb().move).toBeNull();
+    conn.send({ type: 'move', position_mm: [0, 0, 100] });
+    const mv = ws.sent.at(-1);
+    expect(mv.type).toBe('move');
+    expect(mv.id).toBe(1);
+    advance(150);
+    expect(lastHb().move).toBe(1);
+    conn.send({ type: 'stop' }); // even if this stop is lost, the next heartbeat says "no move"
+    advance(150);
+    expect(lastHb().move).toBeNull();
+  });
+
+  it('the end of our move clears its id; the end of an older move does not', () => {
+    conn.connect();
+    const ws = FakeWS.all[0];
+    ws.open();
+    ws.rx(WELCOME);
+    conn.send({ type: 'move' });
+    conn.send({ type: 'move' }); // replaces move 1
+    ws.rx({ type: 'event', kind: 'stopped', message: 'x', data: { move_id: 1 } });
+    expect(conn.moveId).toBe(2);
+    ws.rx({ type: 'event', kind: 'reached', message: 'x', data: { move_id: 2 } });
+    expect(conn.moveId).toBeNull();
+    conn.send({ type: 'move' });
+    ws.drop();
+    expect(conn.moveId).toBeNull(); // a new socket starts with no move (the server stopped it)
+  });
 });
