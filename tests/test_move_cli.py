@@ -91,3 +91,69 @@ def test_run_for_ends_when_less_than_a_nanosecond_is_left():
     finally:
         signal.alarm(0)
     assert abs(s.now - (t0 + 0.0123456789012)) < 2e-9
+
+
+def _tip(geo, lengths_mm):
+    return kin.fk_lengths(geo, np.asarray(lengths_mm, float) * 1e-3).p_tip
+
+
+def test_a_vent_cut_short_by_a_stop_leaves_no_room_the_firmware_lacks():
+    """Regression (fault 10): the loop counts a pulse whole when it sends it, so a vent cut short
+    by a stop gave back room the firmware never had; SimSession did not sync the loop's fill
+    budget from STA as the server does, and the next INF was refused (NAK LIMIT)."""
+    from softtwin.move import SimSession
+    from softtwin.robot import default_robot_path, load_robot
+
+    robot = load_robot(default_robot_path())
+    geo = kin.Geometry.of(robot)
+    s = SimSession(robot, seed=1, preroll_s=1.0, device_args={"firmware_args": {"fill_max_ms": 520}})
+    assert s.move(_tip(geo, [56, 47, 47, 46.5, 46.5, 46.5])).reached  # actuator 1.0 fills ~0.4 s
+    s.run_for(1.5)
+    assert s.loop.start(_tip(geo, [47, 47, 47, 46.5, 46.5, 46.5]), None, s.now, s.feed.estimate(s.now)).ok
+    s.run_for(0.06)  # a long vent of actuator 1.0 is running ...
+    s.loop.stop()  # ... and cut short
+    s.run_for(0.1)
+    fw = s.device.firmware.fills_ms()[0] / 1e3
+    assert fw > 0.35 and s.loop.budget.fill_s[0] >= fw - 1e-3  # the loop knows the air is still in
+    res = s.move(_tip(geo, [59.7, 47, 47, 46.5, 46.5, 46.5]))  # needs more than the firmware's room
+    assert s.device.counters.naks == 0, res.status.reason
+    assert "refused" not in res.status.reason
+
+
+def test_set_geometry_applies_an_edit_as_the_server_does():
+    """SimSession.set_geometry: validated like the server's set_geometry, refused while moving or
+    for other actuators; a new observer (primed: the pose stays known) and a new loop; the twin
+    keeps the physical robot."""
+    from softtwin.move import SimSession
+    from softtwin.robot import RobotError, default_robot_path, load_robot
+
+    robot = load_robot(default_robot_path())
+    geo = kin.Geometry.of(robot)
+    s = SimSession(robot, seed=2, preroll_s=1.0)
+    edit = robot.to_dict()
+    edit["modules"][1]["length_max_mm"] = 55.0
+    edit["modules"][0]["radius_mm"] = 31.0
+    assert s.loop.start(_tip(geo, [52, 50, 50, 50, 51, 50]), None, s.now, s.feed.estimate(s.now)).ok
+    with pytest.raises(RuntimeError, match=r"refused while moving \(stop first\)"):
+        s.set_geometry(edit)
+    s.loop.stop()
+    bad = robot.to_dict()
+    bad["modules"][1]["length_max_mm"] = 40.0
+    with pytest.raises(RobotError, match=r"^set_geometry: modules\[1\]\.length_max_mm: must be greater than"):
+        s.set_geometry(bad)
+    other = robot.to_dict()
+    other["modules"][0]["actuators"] = 4
+    with pytest.raises(RobotError, match="the connected robot has 2 modules with 3,3 actuators"):
+        s.set_geometry(other)
+    loop, sim = s.loop, s.sim
+    assert s.robot is robot
+    s.run_for(0.3)
+    new = s.set_geometry(edit)
+    assert s.robot is new and s.feed.robot is new and s.loop is not loop and s.loop.robot is new
+    assert np.allclose(s.loop.hi[3:], 0.055) and np.allclose(s.feed.observer.geo.radius, [0.031, 0.030])
+    est = s.feed.estimate(s.now)
+    assert est is not None and est.valid  # primed with the latest readings
+    assert np.allclose(s.loop.budget.fill_s, np.asarray(s.device.last_status.fills_s))  # from STA
+    assert s.sim is sim and s.sim.robot is robot  # the twin keeps the real robot
+    res = s.move(_tip(kin.Geometry.of(new), [52, 50, 50, 50, 51, 50]))
+    assert res.status is not None and s.device.counters.naks == 0

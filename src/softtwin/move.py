@@ -16,7 +16,8 @@ observer does not know) to the target, when the move ends. Exit code 0 when reac
 not, 2 on bad arguments.
 
 :class:`SensorFeed` (telemetry -> observer, with sensor validity) and :class:`SimSession`
-(one twin, any number of moves) are reused by the tests and ``benchmarks/bench_closed_loop.py``.
+(one twin, any number of moves; geometry edits applied as the server applies them,
+:meth:`SimSession.set_geometry`) are reused by the tests and ``benchmarks/bench_closed_loop.py``.
 """
 
 from __future__ import annotations
@@ -68,6 +69,12 @@ class SensorFeed:
         self.tof_last = np.full(M, -math.inf)
         self.imu_last = np.full(M, -math.inf)
         self._estimate = None
+        # the latest OK readings as they came (TOF with its offset), and their sample time:
+        # what a new observer is primed with (:meth:`replace_observer`, as the server does)
+        self.tof_raw = np.full(M, np.nan)
+        self.roll_raw = np.full(M, np.nan)
+        self.pitch_raw = np.full(M, np.nan)
+        self.t_raw = -math.inf
 
     def on_sample(self, s) -> None:
         """Telemetry callback: one :class:`~softtwin.link.TofSample` / ``ImuSample`` / ``StatusSample``."""
@@ -80,6 +87,7 @@ class SensorFeed:
             self.tof_last[m] = s.host_t_s
             self.tof_ok[m] = bool(s.ok and s.distance_m is not None)
             if self.tof_ok[m]:
+                self.tof_raw[m], self.t_raw = s.distance_m, max(self.t_raw, s.t_s)
                 tof = np.full(self.M, np.nan)
                 tof[m] = s.distance_m
                 self._estimate = self.observer.update(s.t_s, tof=tof)
@@ -90,10 +98,31 @@ class SensorFeed:
             self.imu_last[m] = s.host_t_s
             self.imu_ok[m] = bool(s.ok)
             if self.imu_ok[m]:
+                self.roll_raw[m], self.pitch_raw[m] = s.roll_rad, s.pitch_rad
+                self.t_raw = max(self.t_raw, s.t_s)
                 r = np.full(self.M, np.nan)
                 q = np.full(self.M, np.nan)
                 r[m], q[m] = s.roll_rad, s.pitch_rad
                 self._estimate = self.observer.update(s.t_s, roll=r, pitch=q)
+
+    def replace_observer(self, robot: Robot, observer=None) -> None:
+        """Observe with a new robot description (same modules) from now on, as the server does
+        after a ``set_geometry`` (``RobotService._rebuild_observer``): a new observer (default:
+        one of the same kind, ``make_observer(name, robot)``), primed with the latest readings, so
+        that the pose stays known; the sensors' validity and freshness are kept."""
+        from .observers import OBSERVERS, make_observer
+
+        if robot.n_modules != self.M:
+            raise ValueError(f"replace_observer: {robot.n_modules} modules, the feed has {self.M}")
+        if observer is None:
+            name = getattr(self.observer, "name", "cc")
+            observer = make_observer(name if name in OBSERVERS else "cc", robot)
+        self.robot = robot
+        self.observer = observer
+        self._estimate = None
+        if math.isfinite(self.t_raw):
+            self._estimate = self.observer.update(self.t_raw, tof=self.tof_raw.copy(),
+                                                  roll=self.roll_raw.copy(), pitch=self.pitch_raw.copy())
 
     def estimate(self, now_s: float):
         """The latest estimate, ``valid`` only when every sensor is OK and fresh (None before any)."""
@@ -187,6 +216,7 @@ class SimSession:
         info = self.device.info
         args = {"pulse_max_s": info.pulse_max_s, "fill_max_s": info.fill_max_s, "clock": self.clock}
         args.update(loop_args or {})
+        self._loop_cls, self._loop_args = cls, args
         self.loop = cls(robot, self.device, **args)
         self.sim = self.device.sim
         self.run_for(preroll_s)
@@ -194,6 +224,67 @@ class SimSession:
     @property
     def now(self) -> float:
         return self.clock.now()
+
+    def set_geometry(self, robot) -> Robot:
+        """Replace the robot description the loop and the observer use, the way the server
+        applies a ``set_geometry`` message (``RobotService._set_geometry`` / ``_apply_robot`` in
+        :mod:`softtwin.server.core`); the twin keeps the physical robot (its actuators, limits
+        and burst length: ``self.sim``, ``self.device``).
+
+        Parameters
+        ----------
+        robot : Robot or mapping
+            A mapping (TOML-shaped, ``_mm`` keys, as the API sends it) is validated first with
+            ``robot_from_dict(robot, "set_geometry")``.
+
+        Returns
+        -------
+        Robot
+            The description now in force.
+
+        Raises
+        ------
+        RobotError
+            An invalid description (the message names the key), or modules/actuators that are
+            not the connected robot's (the server's ``invalid_geometry``). Nothing changes.
+        RuntimeError
+            While a move runs (the server's ``busy``: stop first). Nothing changes.
+
+        As the server: a new observer primed with the latest readings (the pose stays known),
+        a new loop built with the same arguments (what it learned is gone; its fill budget
+        taken from the firmware's last ``STA``, which the server syncs at every update).
+        """
+        from .robot import RobotError, robot_from_dict
+
+        if self.loop.mode == "moving" or self.loop._active:
+            raise RuntimeError("set_geometry: refused while moving (stop first)")
+        if not isinstance(robot, Robot):
+            robot = robot_from_dict(robot, "set_geometry")
+        info = self.device.info
+        if info is not None and tuple(info.actuators) != robot.actuator_counts:
+            raise RobotError(
+                f"set_geometry: modules: the connected robot has {info.modules} modules with "
+                f"{','.join(map(str, info.actuators))} actuators; the description has "
+                f"{robot.n_modules} with {','.join(map(str, robot.actuator_counts))}")
+        self.robot = robot
+        self.feed.replace_observer(robot)
+        self.loop = self._loop_cls(robot, self.device, **self._loop_args)
+        self._sync_budget()
+        return robot
+
+    def _sync_budget(self) -> None:
+        """The loop's fill budget takes the firmware's counters of the last ``STA`` when higher,
+        as the server does before every update (``RobotService._control_job``): the loop's own
+        mirror counts a pulse whole when it is sent, so a vent cut short by a stop would leave
+        it believing in room the firmware does not have (its next ``INF`` refused)."""
+        status = self.device.last_status
+        if status is not None and hasattr(self.loop, "budget"):
+            self.loop.budget.sync(np.asarray(status.fills_s, float))
+
+    def _update(self, est) -> MoveStatus:
+        """One ``loop.update`` at now, as the server runs it (fill budget synced first)."""
+        self._sync_budget()
+        return self.loop.update(self.now, est)
 
     def run_for(self, duration_s: float, period_s: float = LOOP_PERIOD_S) -> MoveStatus | None:
         """Run the twin and the loop's ``update`` for ``duration_s`` [s]."""
@@ -205,7 +296,7 @@ class SimSession:
             self.device.advance(min(period_s, end - self.now))
             est = self.feed.estimate(self.now)
             if est is not None:
-                status = self.loop.update(self.now, est)
+                status = self._update(est)
         return status
 
     def true_error(self, target_m, platform: int | None) -> float:
@@ -232,7 +323,7 @@ class SimSession:
             if moved:
                 lmax, lmin = max(lmax, float(L.max())), min(lmin, float(L.min()))
             est = self.feed.estimate(self.now)
-            status = self.loop.update(self.now, est)
+            status = self._update(est)
             if self.now - t0 > self.loop.timeout_s + 5.0:  # the loop must end itself; a guard only
                 status = self.loop.stop("guard: the loop did not end")
         true_err = self.true_error(target_m, platform)

@@ -1,4 +1,5 @@
-"""Closed-loop faults on the VirtualDevice (virtual clock): sensor faults (8), random moves (10)."""
+"""Closed-loop faults on the VirtualDevice (virtual clock): sensor faults (8). Random moves and
+geometry edits (10): test_faults_random.py."""
 
 from __future__ import annotations
 
@@ -67,38 +68,3 @@ def test_f08_ten_times_the_outlier_rate_is_gated_and_the_move_goes_on_safely(rob
            f"{true_err * 1e3:.2f} mm, over-limit events {len(over)}")
     assert status.mode == "reached" and true_err <= 3.0 * MM
     assert over == [] and np.all(s.sim.lengths() <= hi + 0.1 * MM)
-
-
-def test_f10_random_small_moves_and_geometry_edits_stay_within_limits(robot):
-    """Random sequences of small moves (a time budget of 20 s wall-clock on the virtual clock)."""
-    from dataclasses import replace
-
-    geo = kin.Geometry.of(robot)
-    lo, hi = geo.flat_limits()
-    rng = np.random.default_rng(10)
-    s = SimSession(robot, seed=10, preroll_s=1.0)
-    sent = []
-    dev = s.device
-    ri, rv = dev.inflate, dev.vent
-    dev.inflate = lambda m, a, d: sent.append(("INF", m, a, d)) or ri(m, a, d)
-    dev.vent = lambda m, a, d: sent.append(("VNT", m, a, d)) or rv(m, a, d)
-    t_wall = time.monotonic()
-    n = 0
-    while time.monotonic() - t_wall < 15 and n < 10_000:
-        now = s.sim.lengths()
-        goal = np.clip(now + rng.uniform(-2, 2, now.shape) * MM, lo, hi)
-        tgt = kin.fk_lengths(geo, goal).p_tip
-        if s.loop.start(tgt, None, s.now, s.feed.estimate(s.now)).ok:
-            s.run_for(rng.uniform(0.05, 0.6))
-            if rng.random() < 0.3:
-                s.loop.stop()
-        n += 1
-    s.loop.stop()
-    fills = s.device.firmware.fills_ms()
-    over = [e for e in s.sim.limit_log if e.kind in ("over_max", "burst")]
-    figure("10 random moves", f"{n} random small moves in {time.monotonic() - t_wall:.1f} s wall "
-           f"({s.now:.0f} s virtual), {len(sent)} pulses, longest {max((d for *_, d in sent), default=0):.3f} s, "
-           f"over-limit/burst events {len(over)}, NAKs {s.device.counters.naks}, max fill {max(fills)} ms; "
-           "geometry edits NOT exercised (see docs/safety.md)")
-    assert over == [] and all(0 < d <= 2.0 for *_, d in sent)
-    assert s.device.counters.naks == 0
