@@ -157,3 +157,21 @@ def test_set_geometry_applies_an_edit_as_the_server_does():
     assert s.sim is sim and s.sim.robot is robot  # the twin keeps the real robot
     res = s.move(_tip(kin.Geometry.of(new), [52, 50, 50, 50, 51, 50]))
     assert res.status is not None and s.device.counters.naks == 0
+
+
+def test_an_edit_that_lowers_length_max_below_an_actuator_lets_the_next_move_vent_it_back():
+    """Not a sensor fault: the actuator really is longer than the new limit; the loop vents it."""
+    from softtwin.move import SimSession
+    from softtwin.robot import default_robot_path, load_robot
+
+    robot = load_robot(default_robot_path())
+    s = SimSession(robot, seed=3, preroll_s=1.0)
+    geo = kin.Geometry.of(robot)
+    assert s.move(_tip(geo, [58, 47, 47, 46.5, 46.5, 46.5])).reached
+    assert s.sim.lengths()[0] > 0.055  # 8 mm beyond the limit about to be set
+    edit = robot.to_dict()
+    edit["modules"][0]["length_max_mm"] = 47.0
+    new = s.set_geometry(edit)
+    res = s.move(_tip(kin.Geometry.of(new), [46.5] * 6))
+    assert res.reached, res.start_reason or res.status.reason
+    assert s.sim.lengths()[0] < 0.048 and s.device.counters.naks == 0

@@ -525,8 +525,10 @@ class ClosedLoop:
         The commands alone (the model without the sensors' correction) may take an actuator at
         most this far past a limit (see :meth:`_durations`): what the sensors can buy.
     implausible_m : float [m]
-        Observed lengths shorter than vented (or length_min) less this, or longer than
-        length_max plus this, are a sensor fault: the move stops, nothing is inflated.
+        Observed lengths shorter than vented (or length_min) less this, or longer than the
+        burst length (``actuator.burst_length_mm``; length_max if higher) plus this, are a
+        sensor fault: the move stops, nothing is inflated. (Longer than length_max alone is
+        not: an edit may lower the limit below where an actuator is; the loop vents it back.)
     jump_max_m : float [m]
         A mean residual that moves by more than ``jump_max_m + 0.35 |commanded change|`` from
         the prediction is a sensor fault (a TOF reading 0, a loose sensor): the move stops.
@@ -633,6 +635,10 @@ class ClosedLoop:
         self.max_extra_windows = int(max_extra_windows)
         self.hold = bool(hold)
         self.lo, self.hi = self.geo.flat_limits()
+        # the longest an actuator can physically be (it bursts beyond): an edit may lower
+        # length_max below where an actuator is; that is a robot to vent back, not a bad sensor
+        burst = float(robot.table("actuator").get("burst_length_mm", 90.0)) * 1e-3
+        self.hi_physical = np.maximum(self.hi, burst)
         margin = float(limit_margin_m)
         # IK inside the limits less the margin (Geometry is frozen: a shrunk copy)
         self.geo_ik = replace(self.geo, length_min=self.geo.length_min + margin, length_max=self.geo.length_max - margin)
@@ -848,13 +854,13 @@ class ClosedLoop:
         if L.shape != (self.geo.n_actuators,) or not (np.all(np.isfinite(L)) and np.all(np.isfinite(p))):
             return "sensor invalid: the estimate has no finite pose"
         low = L < np.minimum(self.model.rest, self.lo) - self.implausible_m
-        high = L > self.hi + self.implausible_m
+        high = L > self.hi_physical + self.implausible_m
         if low.any() or high.any():
             j = int(np.flatnonzero(low | high)[0])
             return (f"sensor implausible: actuator {self.module_of[j] + 1}.{self.index_in_module[j]} observed "
                     f"{L[j] * 1e3:.1f} mm long, outside what it can be "
                     f"({(min(self.model.rest[j], self.lo[j]) - self.implausible_m) * 1e3:.1f}.."
-                    f"{(self.hi[j] + self.implausible_m) * 1e3:.1f} mm)")
+                    f"{(self.hi_physical[j] + self.implausible_m) * 1e3:.1f} mm)")
         return ""
 
     def _bends(self) -> np.ndarray:
