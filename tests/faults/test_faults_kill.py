@@ -41,6 +41,15 @@ TWIN_TOL_S = 0.015
 START_S = 40.0  # generous: process start-ups (imports, numpy) on a loaded machine
 
 
+def _reap(proc: subprocess.Popen, timeout_s: float = 10.0) -> None:
+    """Wait for a process asked to stop; kill it if it does not within ``timeout_s``."""
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
+
+
 class TwinProcess:
     """``python -m softtwin.server.sim --events``: the twin in its own process and its events.
 
@@ -106,11 +115,7 @@ class TwinProcess:
             self.proc.stdin.close()  # the twin's way out: stdin closed
         except OSError:
             pass
-        try:
-            self.proc.wait(10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(5)
+        _reap(self.proc)
         self._reader.join(2)
 
 
@@ -154,11 +159,7 @@ class ServerProcess:
     def close(self) -> None:
         if self.proc.poll() is None:
             self.proc.terminate()  # the clean stop: move stopped, CLOSE sent
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+            _reap(self.proc)
         self._reader.join(2)
         self.log.close()
 
