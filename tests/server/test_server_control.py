@@ -190,22 +190,54 @@ def test_a_geometry_edit_is_refused_while_moving(server, clients):
     assert op.state(lambda s: s["mode"] != "moving")["mode"] == "stopped"
 
 
-def test_a_stop_cancels_moves_still_waiting_to_start(server, clients):
-    """Moves queue behind the one starting; a stop sent after them must win: nothing moves."""
+def _hold_command_lock(server, seconds: float):
+    """Hold the server's command lock (as a move that takes long to start would); returns when held."""
+    import asyncio
+    import threading
+
+    held = threading.Event()
+
+    async def hold():
+        async with server.service._cmd_lock:
+            held.set()
+            await asyncio.sleep(seconds)
+
+    asyncio.run_coroutine_threadsafe(hold(), server.service.loop)
+    assert held.wait(2)
+
+
+def test_of_the_moves_waiting_to_start_only_the_latest_starts(server, clients):
     op = clients(server, "operator")
     op.state(lambda s: s["valid"] and s["mode"] in ("idle", "stopped"), timeout=5)
     op.heartbeats(0.1)
-    targets = [reachable_tip_mm(server.service.robot, L) for L in (FAR, NEAR, FAR, NEAR)]
+    targets = [reachable_tip_mm(server.service.robot, L) for L in (FAR, NEAR, FAR)]
+    _hold_command_lock(server, 0.3)
+    for k, t in enumerate(targets):
+        op.send({"type": "move", "position_mm": t, "id": k})
+    ev = op.recv_until(lambda m: m["type"] == "event" and m["kind"] == "move_started", 3)
+    assert ev["data"]["move_id"] == 2  # the latest
+    busy = [m for m in op.received if m["type"] == "error" and m["code"] == "busy"]
+    assert len(busy) == 2 and "superseded" in busy[0]["message"]
+    op.send({"type": "stop"})
+
+
+def test_a_stop_cancels_moves_still_waiting_to_start(server, clients):
+    """Moves wait behind one starting; a stop sent after them must win: nothing moves."""
+    op = clients(server, "operator")
+    op.state(lambda s: s["valid"] and s["mode"] in ("idle", "stopped"), timeout=5)
+    op.heartbeats(0.1)
+    targets = [reachable_tip_mm(server.service.robot, L) for L in (FAR, NEAR, FAR)]
+    _hold_command_lock(server, 0.3)
     for t in targets:
         op.send({"type": "move", "position_mm": t})
     t_stop = time.monotonic()
     op.send({"type": "stop"})
     time.sleep(1.0)
-    assert server.service.move is None and op.state()["mode"] in ("stopped", "idle")
-    late = [v for t, v in lines_after(server.twin, t_stop + 0.05, {"INF", "VNT"})]
+    assert server.service.move is None and server.service.mode_api in ("stopped", "idle")
+    late = [v for t, v in lines_after(server.twin, t_stop, {"INF", "VNT"})]
     assert late == [], f"pulses after the stop: {late}"
-    superseded = [m for m in op.received if m["type"] == "error" and m["code"] == "busy"]
-    assert superseded  # the moves that waited were dropped, each with an answer
+    for _ in range(3):  # every waiting move answered
+        op.recv_until(lambda m: m["type"] == "error" and m["code"] == "busy", 2)
 
 
 def test_a_heartbeat_naming_another_move_stops_the_running_one(server, clients):
