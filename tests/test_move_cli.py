@@ -175,3 +175,19 @@ def test_an_edit_that_lowers_length_max_below_an_actuator_lets_the_next_move_ven
     res = s.move(_tip(kin.Geometry.of(new), [46.5] * 6))
     assert res.reached, res.start_reason or res.status.reason
     assert s.sim.lengths()[0] < 0.048 and s.device.counters.naks == 0
+
+
+def test_a_new_observer_after_an_edit_starts_from_the_filtered_heights_not_one_raw_reading():
+    from softtwin.move import SimSession
+    from softtwin.robot import default_robot_path, load_robot
+
+    robot = load_robot(default_robot_path())
+    s = SimSession(robot, seed=4, preroll_s=2.0)
+    old = s.feed.observer
+    filtered = [f.x for f in old.filters]
+    assert not np.allclose(filtered, s.feed.tof_raw - old.geo.tof_offset, atol=1e-5)  # they differ
+    edit = robot.to_dict()
+    edit["modules"][0]["radius_mm"] = 31.0
+    s.set_geometry(edit)
+    assert s.feed.observer is not old
+    assert np.allclose([f.x for f in s.feed.observer.filters], filtered, atol=1e-12)

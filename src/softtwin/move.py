@@ -108,8 +108,9 @@ class SensorFeed:
     def replace_observer(self, robot: Robot, observer=None) -> None:
         """Observe with a new robot description (same modules) from now on, as the server does
         after a ``set_geometry`` (``RobotService._rebuild_observer``): a new observer (default:
-        one of the same kind, ``make_observer(name, robot)``), primed with the latest readings, so
-        that the pose stays known; the sensors' validity and freshness are kept."""
+        one of the same kind, ``make_observer(name, robot)``), primed with the old filters' heights
+        (where they have one; else the latest readings) and the latest IMU angles, so that the pose
+        stays known; the sensors' validity and freshness are kept."""
         from .observers import OBSERVERS, make_observer
 
         if robot.n_modules != self.M:
@@ -117,11 +118,14 @@ class SensorFeed:
         if observer is None:
             name = getattr(self.observer, "name", "cc")
             observer = make_observer(name if name in OBSERVERS else "cc", robot)
+        old = self.observer
         self.robot = robot
         self.observer = observer
         self._estimate = None
         if math.isfinite(self.t_raw):
-            self._estimate = self.observer.update(self.t_raw, tof=self.tof_raw.copy(),
+            filtered = old.filtered_readings()  # the filters' heights, not one noisy reading
+            tof = np.where(np.isfinite(filtered), filtered, self.tof_raw)
+            self._estimate = self.observer.update(self.t_raw, tof=tof,
                                                   roll=self.roll_raw.copy(), pitch=self.pitch_raw.copy())
 
     def estimate(self, now_s: float):

@@ -1516,7 +1516,9 @@ class RobotService:
             c.enqueue(text)
 
     def _rebuild_observer(self) -> None:
-        """A new observer, primed with the latest readings (the pose stays known)."""
+        """A new observer, primed with the latest readings (the pose stays known): the old
+        filters' heights where they have one (a raw reading is 1.5 mm noisy), the IMU angles."""
+        old = self.observer
         self.observer = make_observer(self.observer_name, self.robot)
         self._epoch += 1
         s = self.sensors
@@ -1527,6 +1529,9 @@ class RobotService:
             return
         f = lambda v: np.nan if v is None else v  # noqa: E731
         tof = np.array([f(v) for v in s.tof_m])
+        if old is not None and old.geo.n_modules == M:
+            filtered = old.filtered_readings()
+            tof = np.where(np.isfinite(filtered), filtered, tof)
         roll = np.array([f(v) for v in s.roll])
         pitch = np.array([f(v) for v in s.pitch])
         self._observe(self._obs_last_t if math.isfinite(self._obs_last_t) else 0.0, tof, roll, pitch)
