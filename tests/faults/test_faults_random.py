@@ -14,7 +14,7 @@ seeds) of 1-3 steps each, the twin and the loop running on from one sequence to 
 - a valid geometry edit (length limits, radius, platform heights, tool offset, name, the
   description's burst length; sometimes back to the real robot's values), applied as the server
   applies ``set_geometry``: :meth:`softtwin.move.SimSession.set_geometry` (a new observer primed
-  with the latest readings, a new loop). The twin's physical robot never changes;
+  with the old filters' heights and the latest IMU angles, a new loop). The twin's physical robot never changes;
 - an invalid edit: refused with the key in the message (validation), or because it is not the
   connected robot's actuators; any edit while moving: refused, busy (then sometimes stop, edit).
 
