@@ -82,8 +82,9 @@ def test_f07_board_reset_mid_session(fault_server, fault_clients):
     during_boot = [v for tt, v in lines_after(srv.twin, t_reset) if tt < t_reset + 0.5]
     figure("7 board reset", f"frames received by the board during its 0.5 s boot: {len(during_boot)}; "
            f"after: {verbs[:6]}...; mode {s['mode']}")
-    # a heartbeat already on its way when the boot ended may come first (it does nothing);
-    # the first command is the fresh HELLO, and nothing is replayed
+    # a heartbeat the link sent before it could know of the reset (it learns of it from BOOT)
+    # may reach the board first (it does nothing); the first command is the fresh HELLO, and
+    # nothing is replayed
     commands = [v for v in verbs if v != "HB"]
     assert during_boot == [] and commands and commands[0] == "HELLO"
     assert not {"INF", "VNT"} & set(verbs)
