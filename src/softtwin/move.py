@@ -123,8 +123,7 @@ class SensorFeed:
         self.observer = observer
         self._estimate = None
         if math.isfinite(self.t_raw):
-            filtered = old.filtered_readings()  # the filters' heights, not one noisy reading
-            tof = np.where(np.isfinite(filtered), filtered, self.tof_raw)
+            tof = old.filtered_readings(fallback=self.tof_raw)  # not one noisy reading
             self._estimate = self.observer.update(self.t_raw, tof=tof,
                                                   roll=self.roll_raw.copy(), pitch=self.pitch_raw.copy())
 

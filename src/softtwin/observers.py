@@ -157,11 +157,15 @@ class Observer:
             self.pitch = np.where(np.isfinite(p), p, self.pitch)
         return self.estimate() if estimate else None
 
-    def filtered_readings(self) -> np.ndarray:
-        """The TOF filters' heights as readings again (height + offset), (M,) [m]; NaN before a
-        module's first reading: what a new observer (an edited description) starts from, instead
-        of one raw, noisy reading (2.95 % of the distance: 1.5 mm on PETER)."""
-        return np.array([f.x for f in self.filters], dtype=float) + self.geo.tof_offset
+    def filtered_readings(self, fallback=None) -> np.ndarray:
+        """The TOF filters' heights as readings again (height + offset), (M,) [m]: what a new
+        observer (an edited description) starts from, instead of one raw, noisy reading (2.95 %
+        of the distance: 1.5 mm on PETER). Before a module's first reading: ``fallback[i]``
+        (array_like (M,) [m], e.g. the latest raw readings), or NaN."""
+        out = np.array([f.x for f in self.filters], dtype=float) + self.geo.tof_offset
+        if fallback is not None:
+            out = np.where(np.isfinite(out), out, np.asarray(fallback, dtype=float))
+        return out
 
     def prime(self, roll, pitch, upto: int) -> int:
         """Compute the kinematic chain of modules ``0 .. upto-1`` ahead of time, for IMU angles

@@ -206,7 +206,8 @@ def _hold_command_lock(server, seconds: float):
     assert held.wait(2)
 
 
-def test_of_the_moves_waiting_to_start_only_the_latest_starts(server, clients):
+def _moves_waiting_to_start(server, clients):
+    """An operator (heartbeating) sends three moves (ids 0, 1, 2) while the command lock is held."""
     op = clients(server, "operator")
     op.state(lambda s: s["valid"] and s["mode"] in ("idle", "stopped"), timeout=5)
     op.heartbeats(0.1)
@@ -214,6 +215,11 @@ def test_of_the_moves_waiting_to_start_only_the_latest_starts(server, clients):
     _hold_command_lock(server, 0.3)
     for k, t in enumerate(targets):
         op.send({"type": "move", "position_mm": t, "id": k})
+    return op
+
+
+def test_of_the_moves_waiting_to_start_only_the_latest_starts(server, clients):
+    op = _moves_waiting_to_start(server, clients)
     ev = op.recv_until(lambda m: m["type"] == "event" and m["kind"] == "move_started", 3)
     assert ev["data"]["move_id"] == 2  # the latest
     busy = [m for m in op.received if m["type"] == "error" and m["code"] == "busy"]
@@ -223,13 +229,7 @@ def test_of_the_moves_waiting_to_start_only_the_latest_starts(server, clients):
 
 def test_a_stop_cancels_moves_still_waiting_to_start(server, clients):
     """Moves wait behind one starting; a stop sent after them must win: nothing moves."""
-    op = clients(server, "operator")
-    op.state(lambda s: s["valid"] and s["mode"] in ("idle", "stopped"), timeout=5)
-    op.heartbeats(0.1)
-    targets = [reachable_tip_mm(server.service.robot, L) for L in (FAR, NEAR, FAR)]
-    _hold_command_lock(server, 0.3)
-    for t in targets:
-        op.send({"type": "move", "position_mm": t})
+    op = _moves_waiting_to_start(server, clients)
     t_stop = time.monotonic()
     op.send({"type": "stop"})
     time.sleep(1.0)

@@ -593,7 +593,7 @@ class RobotService:
         now = time.monotonic()
         self._last_telemetry_t = now
         if raw:  # recorded after this callback: the state goes out first
-            self.loop.call_soon(self._record_samples, raw, self._t_offset)
+            self._record_later(self._record_samples, raw, self._t_offset)
         pending = roll is not None or self._fed
         if pending and self._pend_since is None:
             self._pend_since = now
@@ -1530,8 +1530,7 @@ class RobotService:
         f = lambda v: np.nan if v is None else v  # noqa: E731
         tof = np.array([f(v) for v in s.tof_m])
         if old is not None and old.geo.n_modules == M:
-            filtered = old.filtered_readings()
-            tof = np.where(np.isfinite(filtered), filtered, tof)
+            tof = old.filtered_readings(fallback=tof)
         roll = np.array([f(v) for v in s.roll])
         pitch = np.array([f(v) for v in s.pitch])
         self._observe(self._obs_last_t if math.isfinite(self._obs_last_t) else 0.0, tof, roll, pitch)
