@@ -234,11 +234,16 @@ def test_f15_server_killed_mid_pulse_firmware_closes_valves_and_the_restart_is_d
         t_restart = time.monotonic()
         assert twin.states() == idle
         after_kill = twin.valve_events(t_kill, t_restart)
-        assert all(s == "-" for _, _, s in after_kill), f"a valve opened after the kill: {after_kill}"
-        t_closed = max([t for t, _, _ in after_kill], default=t_kill)
-        dt_closed = t_closed - t_kill
         last_rx = twin.host_lines(t1=t_restart)[-1]  # the last host frame the firmware got
         late_rx = twin.host_lines(t_kill, t_restart)  # written before the kill, read after it
+        # a valve may open after the kill only by a pulse the server wrote before it (still in
+        # the pty); nothing else
+        late_pulses = {twin.pulse(line)[:2] for _, v, line in late_rx if v in ("INF", "VNT")}
+        opened = [(j, s) for _, j, s in after_kill if s != "-"]
+        assert all(o in late_pulses for o in opened), f"a valve opened after the kill: {after_kill}"
+        t_closed = max([t for t, _, _ in after_kill], default=t_kill)
+        dt_closed = t_closed - t_kill
+        t_last_sent = max([t for t, _, _ in late_rx], default=t_kill)  # the killed server's last frame in
         dt_watchdog = t_closed - last_rx[0]
         openings = _openings(twin, t_restart)
         assert openings and all(tc is not None for _, _, _, tc, _ in openings)
@@ -246,7 +251,9 @@ def test_f15_server_killed_mid_pulse_firmware_closes_valves_and_the_restart_is_d
         at_kill = [(tc, allowed) for _, _, t_open, tc, allowed in openings if t_open < t_kill <= tc]
         by_pulse_end = all(tc >= allowed - 0.002 for tc, allowed in at_kill)
         cause = "their pulses ended" if by_pulse_end else "the firmware's watchdog cut the pulse"
-        assert dt_closed <= WATCHDOG_S + TWIN_TOL_S, f"{dt_closed * 1e3:.1f} ms from the kill to all closed"
+        assert t_closed - t_last_sent <= WATCHDOG_S + TWIN_TOL_S, \
+            f"{dt_closed * 1e3:.1f} ms from the kill to all closed ({(t_closed - t_last_sent) * 1e3:.1f} ms " \
+            "after the killed server's last frame reached the firmware)"
         assert by_pulse_end or dt_watchdog <= WATCHDOG_S + TWIN_TOL_S, \
             f"the watchdog closed {dt_watchdog * 1e3:.1f} ms after the last host frame"
 
