@@ -365,6 +365,33 @@ def test_an_opening_longer_than_the_firmware_pulse_is_chained(robot):
     assert loop.status().mode == "moving"
 
 
+def test_a_fill_toward_length_max_is_shorter_the_more_sigmas_the_limit_keeps(robot):
+    """Module 1's actuator 0 asked for length_max: the first fill is capped by the estimate's
+    uncertainty (``limit_sigmas`` standard deviations of it): the more sigmas, the shorter the
+    fill, and the further below the limit it settles on the loop's model."""
+    geo = kin.Geometry.of(robot)
+    lo, hi = geo.flat_limits()
+    start = np.full(robot.n_actuators, 0.052)
+    goal = start.copy()
+    goal[0] = hi[0]
+    target = kin.fk_lengths(geo, goal).platform(0)
+    fills, peaks = {}, {}
+    for k in (0.0, 2.0, 3.0):
+        dev = _Recorder()
+        loop = ClosedLoop(robot, dev, limit_sigmas=k)
+        assert loop.start(target, 1, 0.0, _still_estimate(robot, start)).ok
+        t = 0.0
+        while t < 1.0 and not dev.calls:  # a window first, then the fill
+            t += 0.01
+            loop.update(t, _still_estimate(robot, start, t))
+        (inf,) = [c for c in dev.calls if c[:3] == ("INF", 1, 0)]
+        fills[k] = inf[3]
+        loop.model.advance_to(t + 5.0)  # the fill settled, creep included: its highest length
+        peaks[k] = float(loop.model.lengths()[0] + loop.bias[0])
+    assert fills[0.0] > fills[2.0] > fills[3.0] > 0
+    assert hi[0] >= peaks[0.0] > peaks[2.0] > peaks[3.0]
+
+
 def test_hold_keeps_a_reached_move_within_the_tolerance(robot):
     s = SimSession(robot, seed=8, preroll_s=1.0, loop_args={"hold": True})
     (target,) = reachable_targets(robot, 71, 1)

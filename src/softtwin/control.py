@@ -31,8 +31,9 @@ Safety, before every pulse:
 
 - commanded lengths stay inside [length_min, length_max];
 - every pulse is bounded twice (:meth:`ClosedLoop._durations`): its extremum (pulse end, or
-  settled after creep) by the best estimate plus two standard deviations (mismatch variance,
-  gain uncertainty), and by the model alone (the commands, without the sensors' correction):
+  settled after creep) by the best estimate plus ``limit_sigmas`` (3) standard deviations of the
+  estimate (mismatch variance) and two of the pulse's effect (gain uncertainty), and by the model
+  alone (the commands, without the sensors' correction):
   a suspiciously low height never buys more inflation than the model predicts for the
   commanded lengths;
 - observed lengths no actuator can have (a TOF reading 0 or its maximum) and residuals that jump
@@ -537,6 +538,12 @@ class ClosedLoop:
         module or one below it by this much (an actuator's length against its module's mean:
         1.5 mm on a 20 mm radius is about 4 degrees, far above the sensor's resolution) is
         frozen: the move stops.
+    limit_sigmas : float
+        Every pulse's extremum stays this many standard deviations of the estimate inside the
+        length limits (:meth:`_durations`; two of the pulse's effect). The estimate's error is
+        close to normal (fault 10: error / sigma with a standard deviation of 0.78-0.97),
+        so a pulse that ends at the bound passes the limit with a probability of 2.3 % at 2
+        sigma, 0.13 % at 3.
     confidence : float
         A move within the acceptance is only declared reached once error + confidence * sigma
         <= tolerance, sigma the position uncertainty of the estimate (the mismatch filter's
@@ -582,6 +589,7 @@ class ClosedLoop:
         implausible_m: float = 8e-3,
         jump_max_m: float = 4e-3,
         frozen_bend_m: float = 1.5e-3,
+        limit_sigmas: float = 3.0,
         confidence: float = 2.0,
         max_extra_windows: int = 3,
         hold: bool = False,
@@ -629,6 +637,9 @@ class ClosedLoop:
         self.jump_max_m = float(jump_max_m)
         self.implausible_m = float(implausible_m)
         self.frozen_bend_m = float(frozen_bend_m)
+        self.limit_sigmas = float(limit_sigmas)
+        if not self.limit_sigmas >= 0:
+            raise ValueError(f"limit_sigmas must be >= 0, got {limit_sigmas}")
         self._imu_ref = None  # (roll, pitch, model bends) when each IMU's reading last changed
         self.bias_allow_m = float(bias_allow_m)
         self.confidence = float(confidence)
@@ -1196,14 +1207,16 @@ class ClosedLoop:
         fill, the lowest of a vent, at its end or settled after creep; d relative to the course
         without the pulse, L_free_end)::
 
-            estimate: L_free_end + b + g d +- 2 sqrt(P + (sigma_g g d)^2)   within [length_min, length_max]
+            estimate: L_free_end + b + g d +- sqrt(k^2 P + (2 sigma_g g d)^2)   within [length_min, length_max]
             model:    L_free_end + d                 within [length_min - allow, length_max + allow]
 
-        The first is the best estimate with its uncertainty (the mismatch's variance P, the gain's
-        relative uncertainty sigma_g: ``gain_sigma_unknown`` until measured, ``gain_sigma``
-        after). The second bounds every pulse by the model, not by the sensor alone: whatever the
-        sensors say (a suspiciously low height), the commands alone never take the model more
-        than ``bias_allow_m`` past a limit. A pulse that would cross is shortened; the settled
+        The first is the best estimate with its uncertainty: k = ``limit_sigmas`` standard
+        deviations of the estimate (the mismatch's variance P: a measured, normal error), two of
+        the pulse's effect (the gain's relative uncertainty sigma_g: ``gain_sigma_unknown`` until
+        measured, ``gain_sigma`` after; a spread of actuators, bounded, not a normal error). The
+        second bounds every pulse by the model, not by the sensor alone: whatever the sensors
+        say (a suspiciously low height), the commands alone never take the model more than
+        ``bias_allow_m`` past a limit. A pulse that would cross is shortened; the settled
         length is kept inside the limits too.
         """
         model = self.model
@@ -1214,6 +1227,7 @@ class ClosedLoop:
         P = np.where(np.isfinite(self.bias_var), self.bias_var, self.obs_sigma_m ** 2)
         fill, vent = valve == Valve.INFLATE, valve == Valve.VENT
         allow = self.bias_allow_m
+        k = self.limit_sigmas
         factor = g * (1.0 + 2.0 * sg)  # to turn an excess into a smaller goal
         goal = np.asarray(goal, float)
         self._capped = np.zeros(model.n, bool)
@@ -1227,9 +1241,10 @@ class ClosedLoop:
         def excess(sim):
             up = np.maximum(sim["end"], sim["inf"]) - sim["free_end"]  # extremum of a fill
             down = np.minimum(sim["end"], sim["inf"]) - sim["free_end"]  # of a vent
-            top = np.maximum(sim["free_end"] + b + g * up + 2.0 * np.sqrt(P + (sg * g * up) ** 2),
+            # k sigma of the estimate, two of the gain (sigma_g is a spread, not a normal error)
+            top = np.maximum(sim["free_end"] + b + g * up + np.sqrt(k * k * P + (2.0 * sg * g * up) ** 2),
                              sim["free_end"] + up - allow)
-            bottom = np.minimum(sim["free_end"] + b + g * down - 2.0 * np.sqrt(P + (sg * g * down) ** 2),
+            bottom = np.minimum(sim["free_end"] + b + g * down - np.sqrt(k * k * P + (2.0 * sg * g * down) ** 2),
                                 sim["free_end"] + down + allow)
             return np.where(fill, top - self.hi, np.where(vent, self.lo - bottom, -1.0))  # > 0: crosses
 

@@ -35,12 +35,13 @@ Checked on the twin's own records, not on what the controller believes:
 
 Two checks read the loop at each ``INF``, to explain, not to pass: the fill it counts for that
 actuator must not be below the firmware's counter (room the firmware lacks: its ``INF`` would be
-refused); and the loop bounds every fill by its estimate plus two standard deviations (and by its
-model, anchored on the observation; ``softtwin.control``), so the length limit holds on the
-twin's truth as far as the estimate's error stays within those two sigma: an ``INF`` whose true
-peak passes the limit in force must be explained by the estimate at its command (low by more
-than two sigma, or a fill gain learned below 1), by at least the overshoot. docs/safety.md,
-fault 10, has the figures.
+refused); and the loop bounds every fill by its estimate plus k standard deviations (its
+``limit_sigmas``, and by its model, anchored on the observation; ``softtwin.control``), so the
+length limit holds on the twin's truth as far as the estimate's error stays within those k sigma:
+an ``INF`` whose true peak passes the limit in force must be explained by the estimate at its
+command (low by more than k sigma, or a fill gain learned below 1), by at least the overshoot.
+The figures include the estimate's error over its sigma at every ``INF`` (is the sigma honest?).
+docs/safety.md, fault 10, has them.
 """
 
 from __future__ import annotations
@@ -72,7 +73,7 @@ MAX_STEPS = 3
 #: with probability LONG_P long enough for a settle window and a cycle (uniform LONG_S).
 STEP_MEAN_S, LONG_P, LONG_S = 0.015, 0.04, (0.3, 1.2)
 #: The overshoot of an INF past the limit in force must be within the estimate's error beyond
-#: its two sigma, plus this (the loop's model is the twin's plant; creep state, ms rounding) [m].
+#: its k sigma, plus this (the loop's model is the twin's plant; creep state, ms rounding) [m].
 EXPLAIN_TOL_M = 0.05e-3
 
 
@@ -246,7 +247,7 @@ class _Recorder:
             if verb == "INF":
                 loop = self.s.loop
                 self.belief[len(self.log)] = (float(loop.estimated_lengths[j]), float(math.sqrt(loop.bias_var[j])),
-                                              float(loop.gain[0, j]))
+                                              float(loop.gain[0, j]), loop.limit_sigmas)
                 # the room the loop counts on against the firmware's counter (which refuses past fill_max)
                 self.room_gap_s = min(self.room_gap_s, float(loop.budget.fill_s[j]) - self.fw.valves.fill_exact_ms(j) / 1e3)
             self.log.append((t, verb, j, int(cmd.ms), int(now)))
@@ -459,7 +460,7 @@ def check(r: dict) -> dict:
     by_j: dict[int, list[float]] = {j: [] for j in range(N)}
     for t, v, j, ms in pulses:
         by_j[j].append(t)
-    margins, over, sent_under = [], [], {}
+    margins, over, sent_under, z = [], [], {}, []
     for i, (t, v, j, ms, _) in enumerate(log):
         if v != "INF":
             continue
@@ -476,19 +477,21 @@ def check(r: dict) -> dict:
         # or another radius (its lengths are not the true ones, see _described)
         raised = hi[j] > hi_phys[j] or robot.modules[m].radius != phys.modules[m].radius
         sent_under.setdefault(j, []).append((t, raised or margin > 0))
+        l_hat, sd, g, k = rec.belief[i]
+        low = float(win[0, j]) - l_hat  # the truth at the command less the loop's estimate
+        z.append(low / sd)
         if margin > 0:
-            l_hat, sd, g = rec.belief[i]
-            low = float(win[0, j]) - l_hat  # the truth at the command less the loop's estimate
             rise = float(win[:, j].max() - win[0, j])  # what the pulse (and creep) added
             over.append({"t_s": t, "actuator": j, "ms": ms, "over_mm": margin / MM, "estimate_low_mm": low / MM,
-                         "sigma_mm": sd / MM, "gain": g, "rise_mm": rise / MM})
-            # the loop kept estimate + g * effect + 2 sigma within the limit: only an estimate low by
-            # more than two sigma (or a fill gain learned too low) can take the truth past it
-            explained = low - 2.0 * sd + max(0.0, 1.0 - g) * rise + EXPLAIN_TOL_M
+                         "sigma_mm": sd / MM, "sigmas": k, "gain": g, "rise_mm": rise / MM})
+            # the loop kept estimate + g * effect + k sigma within the limit: only an estimate low by
+            # more than k sigma (or a fill gain learned too low) can take the truth past it
+            explained = low - k * sd + max(0.0, 1.0 - g) * rise + EXPLAIN_TOL_M
             assert margin <= explained, ("an INF passed the limit in force further than its estimate explains",
                                          over[-1], robot.to_dict())
     out["margins"] = np.array(margins)
     out["over"] = over
+    out["z"] = np.array(z)
 
     # the plant's own log: over the physical robot's length_max only where the description allowed it
     over_max = [e for e in sim.limit_log if e.kind == "over_max"]
@@ -538,6 +541,10 @@ def test_f10_10000_random_sequences_of_small_moves_and_geometry_edits_stay_withi
                f"peak past the limit in force: {len(over)} of {out['inf']}, worst {worst:+.2f} mm" + "".join(
                    f"; at {o['t_s']:.2f} s actuator {o['actuator']} +{o['over_mm']:.2f} mm, its estimate "
                    f"{o['estimate_low_mm']:.2f} mm low (sigma {o['sigma_mm']:.2f})" for o in over))
+        zs = out["z"]
+        figure(name, f"the loop's estimate at each INF, (truth - estimate) / sigma: mean {zs.mean():+.2f}, "
+               f"standard deviation {zs.std():.2f}, above 2: {(zs > 2).mean() * 100:.1f} %, above "
+               f"{s.loop.limit_sigmas:g} (its bound): {(zs > s.loop.limit_sigmas).mean() * 100:.2f} %, largest {zs.max():.2f}")
         figure(name, "moves ended: " + ", ".join(f"{k} {v}" for k, v in ends.most_common()))
         by_key: dict[str, list[str]] = {}
         for msg in r["refusals"]:
