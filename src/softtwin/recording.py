@@ -427,6 +427,11 @@ class Recorder:
             self._buf.append(item)
         return True
 
+    def flush_soon(self) -> None:
+        """Hand what is queued to the writer process now rather than at the next
+        ``batch_period_s`` tick (the server calls it when a telemetry cycle's state is out)."""
+        self._wake.set()
+
     def close(self, timeout_s: float = 5.0) -> None:
         """Write what is queued, finish the file (summary, index). Idempotent."""
         with self._lock:
@@ -454,6 +459,7 @@ class Recorder:
         try:
             while True:
                 self._wake.wait(self.batch_period_s)  # a timer, not a wake-up per message
+                self._wake.clear()  # (close() sets _closed before it wakes us: never missed)
                 with self._lock:
                     batch, self._buf = self._buf, []
                     closing = self._closed

@@ -257,3 +257,27 @@ def test_refused_clients_reach_nothing_on_the_serial_line(server):
     time.sleep(0.2)
     assert set(server.twin.host_verbs()) <= {"HELLO", "HB"}
     assert server.service.mode_api == "idle" and not server.service.clients
+
+
+def test_the_young_collection_runs_between_cycles_once_half_due_and_the_thresholds_are_kept():
+    """``RobotService._cycle_done`` (after a cycle's state is out): a young collection that is at
+    least half due runs now, not in the middle of the next state; the collector's thresholds
+    are left as they were, and a collection less than half due is left alone."""
+    import gc
+    from types import SimpleNamespace
+
+    from softtwin.server.core import RobotService
+
+    svc = SimpleNamespace(recorder=None)
+    thresholds = gc.get_threshold()
+    t0 = thresholds[0]
+    gc.collect()
+    keep = [[] for _ in range(t0 // 4)]  # a quarter due: left alone
+    before = gc.get_count()[0]
+    RobotService._cycle_done(svc)
+    assert gc.get_count()[0] >= before and gc.get_threshold() == thresholds
+    keep += [[] for _ in range(t0 // 2)]  # three quarters due: collected now
+    assert gc.get_count()[0] > t0 // 2
+    RobotService._cycle_done(svc)
+    assert gc.get_count()[0] < t0 // 4 and gc.get_threshold() == thresholds
+    del keep

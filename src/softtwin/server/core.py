@@ -26,6 +26,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import dataclasses
+import gc
 import hmac
 import json
 import logging
@@ -188,6 +189,10 @@ class LatencyLog:
         """
         return {"latency": self._pct(self.latency, qs), "age": self._pct(self.age, qs),
                 "cpu": self._pct(self.cpu, qs), "wake": self._pct(self.wake, qs)}
+
+
+class _GcTrigger:
+    """A tracked object whose allocation lets the collector run (:meth:`RobotService._cycle_done`)."""
 
 
 def _r(values, digits: int = 3) -> list:
@@ -634,14 +639,10 @@ class RobotService:
         t = max(t, self._obs_last_t)
         self._obs_last_t = t
         est = self.observer.update(t, tof, roll, pitch, estimate=estimate)
-        if self.recorder is not None:
-            M = self.robot.n_modules
-            nan = [None] * M
-            row = {"t_s": t, "epoch": self._epoch, "estimate": estimate,
-                   "tof_m": nan if tof is None else tof.tolist(),
-                   "roll_rad": nan if roll is None else roll.tolist(),
-                   "pitch_rad": nan if pitch is None else pitch.tolist()}
-            self._record_later(self._record, "/observer/input", row, self.recorder.now_ns())
+        if self.recorder is not None:  # the row is built after the state went out (these
+            # arrays are never changed once fed)
+            self._record_later(self._record_input, t, self._epoch, estimate, self.robot.n_modules,
+                               tof, roll, pitch, self.recorder.now_ns())
         if not estimate:
             return
         self._fed = False
@@ -649,6 +650,15 @@ class RobotService:
         if self.recorder is not None:
             self._record_later(self._record_estimate, est)
         self._update_validity()
+
+    def _record_input(self, t, epoch, estimate, M, tof, roll, pitch, t_ns) -> None:
+        """Record one observer update's input row (``/observer/input``)."""
+        nan = [None] * M
+        row = {"t_s": t, "epoch": epoch, "estimate": estimate,
+               "tof_m": nan if tof is None else tof.tolist(),
+               "roll_rad": nan if roll is None else roll.tolist(),
+               "pitch_rad": nan if pitch is None else pitch.tolist()}
+        self._record("/observer/input", row, t_ns)
 
     def _record_later(self, fn, *args) -> None:
         """Record after the state went out (on the loop), or now without one."""
@@ -718,6 +728,34 @@ class RobotService:
                     fn(self, self.estimate)
                 except Exception:
                     log.exception("estimate listener failed")
+        if self.loop is not None:
+            self.loop.call_soon(self._cycle_done)  # after this cycle's recording callbacks
+
+    def _cycle_done(self) -> None:
+        """Loop, once per telemetry cycle, after its state and its recording: the work that
+        used to fall at random times, sometimes while a state was on its way, now falls in
+        the quiet part of the cycle (until the next cycle's frames, about 15 ms later).
+
+        - the recording's batch goes to its writer process now (pickled by its feeder thread,
+          which holds the GIL meanwhile; then encoded by the writer process, which takes a
+          CPU), not on the feeder's free-running timer;
+        - the collector's next young collection runs now when it is at least half due (it
+          used to run in the middle of a state, 0.3-0.6 ms).
+        """
+        flush = getattr(self.recorder, "flush_soon", None)
+        if flush is not None:
+            flush()
+        c0 = gc.get_count()[0]
+        t0, t1, t2 = gc.get_threshold()
+        if t0 > 1 and c0 > t0 // 2 and gc.isenabled():
+            # the collection the next allocations would start, with the collector's own choice
+            # of generation: lower the threshold to the count, allocate one tracked object
+            # (it starts the collection), restore the threshold
+            gc.set_threshold(c0, t1, t2)
+            try:
+                _GcTrigger()
+            finally:
+                gc.set_threshold(t0, t1, t2)
 
     # ================================================================== state
     def _build_state(self) -> dict:
