@@ -1,5 +1,5 @@
-"""Closed-loop faults on the VirtualDevice (virtual clock): sensor faults (8). Random moves and
-geometry edits (10): test_faults_random.py."""
+"""Closed-loop faults on the VirtualDevice (virtual clock): sensor faults (8); and a frozen sensor
+on the real server. Random moves and geometry edits (10): test_faults_random.py."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from faults_helpers import figure
+from faults_helpers import (NEAR, WsClient, ensure_idle, fault_server, figure, reachable_tip_mm,  # noqa: F401
+                            start_actuating_move)
 from softtwin import kinematics as kin
 from softtwin.move import SimSession
 from softtwin.twin.plant import Valve
@@ -68,3 +69,44 @@ def test_f08_ten_times_the_outlier_rate_is_gated_and_the_move_goes_on_safely(rob
            f"{true_err * 1e3:.2f} mm, over-limit events {len(over)}")
     assert status.mode == "reached" and true_err <= 3.0 * MM
     assert over == [] and np.all(s.sim.lengths() <= hi + 0.1 * MM)
+
+
+@pytest.mark.parametrize("sensor", ["imu", "tof"])
+def test_f08_a_frozen_sensor_is_marked_invalid_on_the_server_until_its_reading_changes(fault_server, sensor):
+    """On the real server (the twin behind a pty): a sensor frozen mid-move stops the move
+    (``sensor_invalid``), is shown not OK in the state and makes it invalid, so the next move is
+    refused ``not_ready``; once the sensor reads again (fault cleared) the state is valid and a
+    move starts."""
+    srv = fault_server
+    op = WsClient(srv.ws_url, srv.token, "operator")
+    try:
+        start_actuating_move(op, srv)
+        t_fault = time.monotonic()
+        srv.twin.set_sensor_fault(sensor, 2, "freeze")
+        ev = op.seen(lambda m: m["type"] == "event" and m["kind"] == "sensor_invalid", timeout=6)
+        detect = time.monotonic() - t_fault
+        name = {"imu": "IMU", "tof": "TOF"}[sensor]
+        marked = op.seen(lambda m: m["type"] == "event" and m["kind"] == "sensor_invalid"
+                         and f"(frozen: {name} 2" in m["message"], timeout=2)
+        assert marked["data"]["modules"] == [2]
+        st = op.state(lambda s: s["mode"] != "moving" and not s["sensors"][1][f"{sensor}_ok"], timeout=2)
+        assert not st["valid"] and st["sensors"][0][f"{sensor}_ok"]
+        assert srv.service.sensors.frozen() == [1]
+        time.sleep(0.3)
+        assert not srv.service.valid, "a frozen sensor stays invalid while it repeats itself"
+        op.send({"type": "move", "position_mm": reachable_tip_mm(srv.service.robot, NEAR)})
+        err = op.recv_until(lambda m: m["type"] == "error", 3)
+        assert err["code"] == "not_ready", err
+        srv.twin.set_sensor_fault(sensor, 2, None)
+        t_clear = time.monotonic()
+        op.state(lambda s: s["valid"] and s["sensors"][1][f"{sensor}_ok"], timeout=4)
+        back = time.monotonic() - t_clear
+        figure(f"8 {sensor} frozen, server", f"move stopped {detect * 1e3:.0f} ms after the freeze ({ev['message'][:50]!r}); "
+               f"{marked['message']!r}; the next move refused not_ready; valid again {back * 1e3:.0f} ms after it "
+               "read again")
+        op.send({"type": "move", "position_mm": reachable_tip_mm(srv.service.robot, NEAR)})
+        ev = op.recv_until(lambda m: m["type"] in ("event", "error") and m.get("kind") != "geometry", 5)
+        assert ev["type"] == "event" and ev["kind"] == "move_started", ev
+    finally:
+        ensure_idle(srv, op)
+        op.close()

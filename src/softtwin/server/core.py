@@ -31,6 +31,7 @@ import hmac
 import json
 import logging
 import math
+import re
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -224,9 +225,22 @@ class _Move:
     client_id: Any = None  # the operator's id of this move (move.id), echoed in its events
 
 
+#: A move the loop failed for a frozen IMU, or as inconsistent on a module whose TOF repeated
+#: its reading this many times in a row: that sensor is marked frozen (not OK, the estimate not
+#: valid, no move starts) until its reading changes.
+TOF_FROZEN_REPEATS = 2
+_FROZEN_IMU = re.compile(r"sensor frozen: IMU (\d+)\b")
+_INCONSISTENT = re.compile(r"sensor inconsistent with the model: actuator (\d+)\.")
+
+
 @dataclass
 class _Sensors:
-    """Latest sensor readings per module, as the state shows them."""
+    """Latest sensor readings per module, as the state shows them.
+
+    ``imu_frozen[i]`` / ``tof_frozen[i]``: the reading a sensor was found frozen at (None: not
+    frozen); it counts as invalid until a different reading comes. ``tof_repeats[i]``: how many
+    readings in a row repeated the one before.
+    """
 
     n: int
     tof_m: list = field(default_factory=list)
@@ -236,6 +250,9 @@ class _Sensors:
     pitch: list = field(default_factory=list)
     imu_ok: list = field(default_factory=list)
     imu_t: list = field(default_factory=list)
+    tof_repeats: list = field(default_factory=list)
+    imu_frozen: list = field(default_factory=list)
+    tof_frozen: list = field(default_factory=list)
 
     def __post_init__(self) -> None:
         n = self.n
@@ -246,6 +263,13 @@ class _Sensors:
         self.pitch = [None] * n
         self.imu_ok = [False] * n
         self.imu_t = [-math.inf] * n
+        self.tof_repeats = [0] * n
+        self.imu_frozen = [None] * n
+        self.tof_frozen = [None] * n
+
+    def frozen(self) -> list[int]:
+        """Modules (0-based) with a sensor marked frozen."""
+        return [i for i in range(self.n) if self.imu_frozen[i] is not None or self.tof_frozen[i] is not None]
 
 
 class RobotService:
@@ -565,6 +589,8 @@ class RobotService:
                     pitch[i] = s.pitch_rad
                     s_.roll[i] = s.roll_rad
                     s_.pitch[i] = s.pitch_rad
+                    if s_.imu_frozen[i] is not None and s_.imu_frozen[i] != (s.roll_rad, s.pitch_rad):
+                        s_.imu_frozen[i] = None  # it moves again
                 sensor_data = True
                 if rec:
                     raw.append(s)
@@ -574,8 +600,11 @@ class RobotService:
                     continue
                 s_.tof_ok[i] = s.ok
                 s_.tof_t[i] = s.host_t_s
-                s_.tof_m[i] = s.distance_m if s.ok else None
+                prev, s_.tof_m[i] = s_.tof_m[i], s.distance_m if s.ok else None
                 if s.ok and s.distance_m is not None:
+                    s_.tof_repeats[i] = s_.tof_repeats[i] + 1 if s.distance_m == prev else 0
+                    if s_.tof_frozen[i] is not None and s.distance_m != s_.tof_frozen[i]:
+                        s_.tof_frozen[i] = None
                     tof = np.full(M, np.nan)
                     tof[i] = s.distance_m
                     self._observe(t_obs, tof, None, None, estimate=False)
@@ -674,17 +703,22 @@ class RobotService:
         tof_fresh = 1.0  # the firmware reports a silent TOF as TIMEOUT after 0.42 s itself
         imu_fresh = 0.5  # 25 telemetry periods at 50 Hz
         ok = (self.link_state == READY and est is not None and est.valid
-              and all(s.tof_ok) and all(s.imu_ok)
+              and all(s.tof_ok) and all(s.imu_ok) and not s.frozen()
               and all(now - t < tof_fresh for t in s.tof_t) and all(now - t < imu_fresh for t in s.imu_t)
               and bool(np.all(np.isfinite(est.pose.p_tip))))
         self.valid = ok
         if self._was_valid and not ok and self.link_state == READY:
+            frozen = s.frozen()
             bad = [i + 1 for i in range(self.robot.n_modules)
-                   if not (s.tof_ok[i] and s.imu_ok[i] and now - s.tof_t[i] < tof_fresh
-                           and now - s.imu_t[i] < imu_fresh)]
+                   if i in frozen or not (s.tof_ok[i] and s.imu_ok[i] and now - s.tof_t[i] < tof_fresh
+                                          and now - s.imu_t[i] < imu_fresh)]
             log.warning("sensors invalid: %s", [(i + 1, s.tof_ok[i], s.imu_ok[i], round(now - s.tof_t[i], 3),
                                                  round(now - s.imu_t[i], 3)) for i in range(self.robot.n_modules)])
             msg = f"sensors invalid on module(s) {', '.join(map(str, bad)) or '?'}"
+            if frozen:
+                msg += (" (frozen: " + ", ".join(
+                    f"{'IMU' if s.imu_frozen[i] is not None else 'TOF'} {i + 1}" for i in frozen)
+                        + "; valid again when its reading changes)")
             if self.move is not None:
                 self._end_move("stopped", "sensor_invalid", msg + ": move stopped, valves closed")
             else:
@@ -783,13 +817,17 @@ class RobotService:
         bad = getattr(est, "tof_implausible", None)
         if bad is not None and bad.any():  # a reading no module can give: not OK either
             tof_ok = [ok and not b for ok, b in zip(tof_ok, bad.tolist())]
+        imu_ok = s.imu_ok
+        if s.frozen():  # found frozen by the loop: not OK until the reading changes
+            tof_ok = [ok and f is None for ok, f in zip(tof_ok, s.tof_frozen)]
+            imu_ok = [ok and f is None for ok, f in zip(imu_ok, s.imu_frozen)]
         sensors = [{
             "tof_mm": None if tof is None else round(tof * 1e3, 1),
             "tof_filtered_mm": h,
             "roll_deg": None if r is None else round(math.degrees(r), 2),
             "pitch_deg": None if p is None else round(math.degrees(p), 2),
             "tof_ok": tok, "imu_ok": iok,
-        } for tof, h, r, p, tok, iok in zip(s.tof_m, heights, s.roll, s.pitch, tof_ok, s.imu_ok)]
+        } for tof, h, r, p, tok, iok in zip(s.tof_m, heights, s.roll, s.pitch, tof_ok, imu_ok)]
         faults = _fault_names(self.fw_faults) if self.link_state == READY else []
         if self.estop_latched and "ESTOP" not in faults:
             faults.append("ESTOP")
@@ -1399,8 +1437,26 @@ class RobotService:
             self._end_move("stopped", "timeout", st.reason or "time-out", data=data)
         elif st.reason.startswith("sensor"):
             self._end_move("stopped", "sensor_invalid", st.reason, data=data)
+            self._mark_frozen(st.reason)
         else:
             self._end_move("stopped", "stopped", st.reason or st.mode, data=data)
+
+    def _mark_frozen(self, reason: str) -> None:
+        """After the loop stopped a move for a sensor: an IMU it found frozen, or the TOF of a
+        module it found inconsistent that has repeated its reading ``TOF_FROZEN_REPEATS`` times,
+        is marked frozen at its reading (invalid until the reading changes)."""
+        s = self.sensors
+        if (m := _FROZEN_IMU.match(reason)) and 0 < int(m[1]) <= s.n:
+            i = int(m[1]) - 1
+            if s.roll[i] is not None:
+                s.imu_frozen[i] = (s.roll[i], s.pitch[i])
+        elif (m := _INCONSISTENT.match(reason)) and 0 < int(m[1]) <= s.n:
+            i = int(m[1]) - 1
+            if s.tof_m[i] is not None and s.tof_repeats[i] >= TOF_FROZEN_REPEATS:
+                s.tof_frozen[i] = s.tof_m[i]
+        if s.frozen():
+            log.warning("sensors marked frozen: IMU %s, TOF %s", s.imu_frozen, s.tof_frozen)
+            self._update_validity()
 
     def _end_move(self, mode: str, kind: str | None, message: str, *, close: bool = True,
                   event: bool = True, data: dict | None = None, halt: bool = True) -> None:
