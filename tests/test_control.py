@@ -415,5 +415,5 @@ def test_an_imu_that_does_not_move_while_the_pulses_bend_its_module_stops_the_mo
         t += 0.01
         loop.update(t, _still_estimate(robot, start, t))
     st = loop.status()
-    assert st.mode == "failed" and st.reason.startswith("sensor frozen: IMU 1")
+    assert st.mode == "failed" and st.reason.startswith("sensor frozen: IMU 1") and st.suspect == ("imu", 1)
     assert dev.calls[-1][0] == "CLOSE"

@@ -134,6 +134,10 @@ class MoveStatus:
         Why the move ended ("" while moving).
     iterations : int
         Feed-forward/feedback cycles done.
+    suspect : tuple (str, int) or None
+        The sensor a "failed" move ended on, for the server to mark: ``("imu", m)`` an IMU
+        found frozen, ``("module", m)`` module m observed where the commanded pulses cannot
+        have put it (its TOF, or its actuators); modules 1-based.
     """
 
     mode: str
@@ -142,6 +146,7 @@ class MoveStatus:
     elapsed_s: float
     reason: str = ""
     iterations: int = 0
+    suspect: tuple | None = None
 
     @property
     def done(self) -> bool:
@@ -800,7 +805,8 @@ class ClosedLoop:
             elapsed = (self.t_end if self.t_end is not None else self.now) - self.t0
         else:
             elapsed = 0.0
-        return MoveStatus(self.mode, self.error_m, self.n_pulses, max(0.0, elapsed), self.reason, self.iterations)
+        return MoveStatus(self.mode, self.error_m, self.n_pulses, max(0.0, elapsed), self.reason, self.iterations,
+                          self.suspect)
 
     @property
     def estimated_lengths(self) -> np.ndarray:
@@ -824,6 +830,7 @@ class ClosedLoop:
         self.n_pulses = 0
         self.iterations = 0
         self.reason = ""
+        self.suspect = None
         self._errors: list[float] = []
         self._extra_windows = 0  # windows looked again before declaring reached
         self._held_windows = 0  # windows waited while the safety bound held every pulse back
@@ -906,6 +913,7 @@ class ClosedLoop:
             n = self.geo.offsets[i + 1]  # actuators of modules 0..i
             bent = float(np.max(np.abs(bends[:n] - B0[i, :n]))) if n else 0.0
             if bent >= self.frozen_bend_m:
+                self.suspect = ("imu", i + 1)
                 return (f"sensor frozen: IMU {i + 1} gave the same reading while the pulses bent "
                         f"the robot below it by {bent * 1e3:.1f} mm")
         return ""
@@ -967,6 +975,7 @@ class ClosedLoop:
             j = int(np.argmax(np.abs(nu) - allowed))
             reason = (f"sensor inconsistent with the model: actuator {self.module_of[j] + 1}.{self.index_in_module[j]} "
                       f"observed {nu[j] * 1e3:+.1f} mm from where the commanded pulses put it")
+            self.suspect = ("module", int(self.module_of[j]) + 1)
             self._pending_change[:] = 0.0
             self._pending_valve[:] = 0
             if self._active:

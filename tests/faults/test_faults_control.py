@@ -51,6 +51,8 @@ def test_f08_sensor_fault_stops_inflation(robot, sensor, fault):
            f"max length {s.sim.lengths().max() * 1e3:.1f} mm (limit {hi.max() * 1e3:.1f})")
     assert over == [] and np.all(s.sim.lengths() <= hi + 0.1 * MM)
     assert status.mode == "failed" and late_inf == []
+    if fault == "freeze":  # the loop names the sensor (the server marks it frozen)
+        assert status.suspect == ("imu" if sensor == "imu" else "module", 2)
 
 
 def test_f08_ten_times_the_outlier_rate_is_gated_and_the_move_goes_on_safely(robot):

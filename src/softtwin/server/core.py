@@ -31,7 +31,6 @@ import hmac
 import json
 import logging
 import math
-import re
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -225,12 +224,10 @@ class _Move:
     client_id: Any = None  # the operator's id of this move (move.id), echoed in its events
 
 
-#: A move the loop failed for a frozen IMU, or as inconsistent on a module whose TOF repeated
-#: its reading this many times in a row: that sensor is marked frozen (not OK, the estimate not
-#: valid, no move starts) until its reading changes.
+#: A move the loop failed as inconsistent on a module whose TOF repeated its reading this many
+#: times in a row: that TOF is marked frozen (not OK, the estimate not valid, no move starts)
+#: until its reading changes; an IMU the loop found frozen likewise.
 TOF_FROZEN_REPEATS = 2
-_FROZEN_IMU = re.compile(r"sensor frozen: IMU (\d+)\b")
-_INCONSISTENT = re.compile(r"sensor inconsistent with the model: actuator (\d+)\.")
 
 
 @dataclass
@@ -1437,23 +1434,23 @@ class RobotService:
             self._end_move("stopped", "timeout", st.reason or "time-out", data=data)
         elif st.reason.startswith("sensor"):
             self._end_move("stopped", "sensor_invalid", st.reason, data=data)
-            self._mark_frozen(st.reason)
+            self._mark_frozen(getattr(st, "suspect", None))
         else:
             self._end_move("stopped", "stopped", st.reason or st.mode, data=data)
 
-    def _mark_frozen(self, reason: str) -> None:
-        """After the loop stopped a move for a sensor: an IMU it found frozen, or the TOF of a
-        module it found inconsistent that has repeated its reading ``TOF_FROZEN_REPEATS`` times,
-        is marked frozen at its reading (invalid until the reading changes)."""
+    def _mark_frozen(self, suspect) -> None:
+        """After the loop stopped a move for a sensor (``MoveStatus.suspect``): an IMU it found
+        frozen, or the TOF of a module it found inconsistent that has repeated its reading
+        ``TOF_FROZEN_REPEATS`` times, is marked frozen at its reading (invalid until the reading
+        changes)."""
         s = self.sensors
-        if (m := _FROZEN_IMU.match(reason)) and 0 < int(m[1]) <= s.n:
-            i = int(m[1]) - 1
-            if s.roll[i] is not None:
-                s.imu_frozen[i] = (s.roll[i], s.pitch[i])
-        elif (m := _INCONSISTENT.match(reason)) and 0 < int(m[1]) <= s.n:
-            i = int(m[1]) - 1
-            if s.tof_m[i] is not None and s.tof_repeats[i] >= TOF_FROZEN_REPEATS:
-                s.tof_frozen[i] = s.tof_m[i]
+        if suspect is None or not 0 < suspect[1] <= s.n:
+            return
+        kind, i = suspect[0], suspect[1] - 1
+        if kind == "imu" and s.roll[i] is not None:
+            s.imu_frozen[i] = (s.roll[i], s.pitch[i])
+        elif kind == "module" and s.tof_m[i] is not None and s.tof_repeats[i] >= TOF_FROZEN_REPEATS:
+            s.tof_frozen[i] = s.tof_m[i]
         if s.frozen():
             log.warning("sensors marked frozen: IMU %s, TOF %s", s.imu_frozen, s.tof_frozen)
             self._update_validity()
