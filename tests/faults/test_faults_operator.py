@@ -109,6 +109,19 @@ def test_f03_stop_lost_while_the_web_client_keeps_heartbeating(fault_server, fau
 
 
 # ------------------------------------------------------------------ 18. emergency stop
+def _nothing_after_the_estop_but_a_pulse_already_on_its_way(twin) -> None:
+    """The host frames after the last move's first ``ESTOP``: no ``CLOSE`` (it would end the
+    venting); a pulse is allowed only if it had passed the arm check before the e-stop (it may
+    reach the firmware just after the ``ESTOP``, which refuses it) and an ``ESTOP`` follows it."""
+    verbs = [line.split(b" ", 1)[0].decode("ascii", "replace") for _, line in list(twin.lines_in)]
+    start = max(i for i, v in enumerate(verbs) if v == "RESET") + 1 if "RESET" in verbs else 0
+    after = verbs[verbs.index("ESTOP", start) + 1:]
+    assert "CLOSE" not in after, after
+    pulses = [i for i, v in enumerate(after) if v in ("INF", "VNT")]
+    assert len(pulses) <= 1, after
+    assert not pulses or "ESTOP" in after[pulses[0] + 1:], after
+
+
 def test_f18_estop_vents_every_valve_within_100_ms_on_the_twin(fault_server, fault_clients):
     srv = fault_server
     n = srv.service.robot.n_actuators
@@ -126,7 +139,7 @@ def test_f18_estop_vents_every_valve_within_100_ms_on_the_twin(fault_server, fau
         esc = wait_lines(srv.twin, t0, {"ESTOP"})
         figures.append((who.welcome["role"], (esc[0][0] - t0) * 1e3, dt_vent * 1e3))
         assert dt_vent <= 0.1
-        assert not lines_after(srv.twin, esc[0][0], {"CLOSE", "INF", "VNT"})
+        _nothing_after_the_estop_but_a_pulse_already_on_its_way(srv.twin)
         op.stop_heartbeats()
         op.send({"type": "move", "position_mm": reachable_tip_mm(srv.service.robot, NEAR)})
         assert op.recv_until(lambda m: m["type"] == "error")["code"] == "fault"

@@ -43,7 +43,8 @@ class GuardedDevice:
       again after a pulse that had passed the check before (it may have gone out after the
       first ``CLOSE``);
     - after :meth:`estop` no ``CLOSE`` is sent (it would end the e-stop's venting) until
-      :meth:`reset_faults` succeeds; an ``ESTOP`` racing a ``CLOSE`` is sent again after it.
+      :meth:`reset_faults` succeeds; an ``ESTOP`` racing a ``CLOSE`` or a pulse is sent again
+      after it.
 
     Parameters
     ----------
@@ -118,14 +119,20 @@ class GuardedDevice:
                 self._closing = False
 
     def estop(self, timeout_s: float | None = None):
-        """``ESTOP`` now (again after a ``CLOSE`` that was on its way)."""
+        """``ESTOP`` now; again after a ``CLOSE`` or a pulse that was on its way (a pulse that
+        passed the arm check before may reach the firmware after the first ``ESTOP``: the
+        firmware refuses it, ``NAK FAULT``, and ``ESTOP`` stays the last word either way)."""
         self._armed.clear()
         self.estopped = True
         self.estop_t = time.monotonic()
         racing = self._closing
+        in_flight = self._pulsing
         result = self._call("ESTOP", (), self.link.estop, timeout_s)
         if racing:
             with self._close_lock:
+                result = self._call("ESTOP", (), self.link.estop, timeout_s)
+        if in_flight:
+            with self._pulse_lock:
                 result = self._call("ESTOP", (), self.link.estop, timeout_s)
         return result
 
