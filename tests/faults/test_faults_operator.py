@@ -113,13 +113,20 @@ def _nothing_after_the_estop_but_a_pulse_already_on_its_way(twin) -> None:
     """The host frames after the last move's first ``ESTOP``: no ``CLOSE`` (it would end the
     venting); a pulse is allowed only if it had passed the arm check before the e-stop (it may
     reach the firmware just after the ``ESTOP``, which refuses it) and an ``ESTOP`` follows it."""
-    verbs = [line.split(b" ", 1)[0].decode("ascii", "replace") for _, line in list(twin.lines_in)]
-    start = max(i for i, v in enumerate(verbs) if v == "RESET") + 1 if "RESET" in verbs else 0
-    after = verbs[verbs.index("ESTOP", start) + 1:]
+    def after_estop():
+        verbs = [line.split(b" ", 1)[0].decode("ascii", "replace") for _, line in list(twin.lines_in)]
+        start = max(i for i, v in enumerate(verbs) if v == "RESET") + 1 if "RESET" in verbs else 0
+        return verbs[verbs.index("ESTOP", start) + 1:]
+
+    def settled(after):  # no pulse, or the ESTOP sent again after it has arrived
+        pulses = [i for i, v in enumerate(after) if v in ("INF", "VNT")]
+        return not pulses or "ESTOP" in after[pulses[-1] + 1:]
+
+    wait_for(lambda: settled(after_estop()), 1.0)
+    after = after_estop()
     assert "CLOSE" not in after, after
-    pulses = [i for i, v in enumerate(after) if v in ("INF", "VNT")]
-    assert len(pulses) <= 1, after
-    assert not pulses or "ESTOP" in after[pulses[0] + 1:], after
+    assert sum(v in ("INF", "VNT") for v in after) <= 1, after
+    assert settled(after), after
 
 
 def test_f18_estop_vents_every_valve_within_100_ms_on_the_twin(fault_server, fault_clients):
