@@ -268,6 +268,11 @@ class _Sensors:
         """Modules (0-based) with a sensor marked frozen."""
         return [i for i in range(self.n) if self.imu_frozen[i] is not None or self.tof_frozen[i] is not None]
 
+    def ok_now(self) -> tuple[list, list]:
+        """``(tof_ok, imu_ok)`` per module: the sensor's status is OK and it is not marked frozen."""
+        return ([ok and f is None for ok, f in zip(self.tof_ok, self.tof_frozen)],
+                [ok and f is None for ok, f in zip(self.imu_ok, self.imu_frozen)])
+
 
 class RobotService:
     """The robot, its safety rules and its clients, on one event loop.
@@ -699,16 +704,17 @@ class RobotService:
         est = self.estimate
         tof_fresh = 1.0  # the firmware reports a silent TOF as TIMEOUT after 0.42 s itself
         imu_fresh = 0.5  # 25 telemetry periods at 50 Hz
+        tof_ok, imu_ok = s.ok_now()
         ok = (self.link_state == READY and est is not None and est.valid
-              and all(s.tof_ok) and all(s.imu_ok) and not s.frozen()
+              and all(tof_ok) and all(imu_ok)
               and all(now - t < tof_fresh for t in s.tof_t) and all(now - t < imu_fresh for t in s.imu_t)
               and bool(np.all(np.isfinite(est.pose.p_tip))))
         self.valid = ok
         if self._was_valid and not ok and self.link_state == READY:
             frozen = s.frozen()
             bad = [i + 1 for i in range(self.robot.n_modules)
-                   if i in frozen or not (s.tof_ok[i] and s.imu_ok[i] and now - s.tof_t[i] < tof_fresh
-                                          and now - s.imu_t[i] < imu_fresh)]
+                   if not (tof_ok[i] and imu_ok[i] and now - s.tof_t[i] < tof_fresh
+                           and now - s.imu_t[i] < imu_fresh)]
             log.warning("sensors invalid: %s", [(i + 1, s.tof_ok[i], s.imu_ok[i], round(now - s.tof_t[i], 3),
                                                  round(now - s.imu_t[i], 3)) for i in range(self.robot.n_modules)])
             msg = f"sensors invalid on module(s) {', '.join(map(str, bad)) or '?'}"
@@ -810,14 +816,10 @@ class RobotService:
             h = (est.height + self.geo.tof_offset) * 1e3
             heights = [round(v, 2) if v == v else None for v in h.tolist()]  # NaN != NaN
         s = self.sensors
-        tof_ok = s.tof_ok
+        tof_ok, imu_ok = s.ok_now()  # a sensor found frozen is not OK until its reading changes
         bad = getattr(est, "tof_implausible", None)
         if bad is not None and bad.any():  # a reading no module can give: not OK either
             tof_ok = [ok and not b for ok, b in zip(tof_ok, bad.tolist())]
-        imu_ok = s.imu_ok
-        if s.frozen():  # found frozen by the loop: not OK until the reading changes
-            tof_ok = [ok and f is None for ok, f in zip(tof_ok, s.tof_frozen)]
-            imu_ok = [ok and f is None for ok, f in zip(imu_ok, s.imu_frozen)]
         sensors = [{
             "tof_mm": None if tof is None else round(tof * 1e3, 1),
             "tof_filtered_mm": h,
@@ -1434,7 +1436,7 @@ class RobotService:
             self._end_move("stopped", "timeout", st.reason or "time-out", data=data)
         elif st.reason.startswith("sensor"):
             self._end_move("stopped", "sensor_invalid", st.reason, data=data)
-            self._mark_frozen(getattr(st, "suspect", None))
+            self._mark_frozen(st.suspect)
         else:
             self._end_move("stopped", "stopped", st.reason or st.mode, data=data)
 
