@@ -8,13 +8,19 @@ random actuator lengths inside the limits). The same targets and seeds are run w
 ``--perturbed`` also runs the model loop on twins whose actuators differ from the model
 (stroke +-10 %, time constants +-20 %, creep +-0.03 / +-20 %, per actuator, seeded).
 
-Prints per controller: share reached, true error median / max (twin's true platform position to
-the target when the move ends), median and 90th-percentile simulated time, pulses and
+Each twin tares its IMUs on its first 1.5 s at rest (``--tare-s``; it starts vented and straight,
+the IMU calibration pose).
+
+Prints per controller: share reached, true error median / p99 / max (twin's true platform position
+to the target when the move ends) and the moves beyond 3 mm, median and 90th-percentile simulated time, pulses and
 iterations (median), true error 3 s after the end (creep), and how often a true actuator length
 left [length_min, length_max] during the moves (``over_max`` events of the twin's limit log,
-and lengths below length_min after having been inside).
+and lengths below length_min after having been inside), and the same error figures over the
+*interior* targets: those with an IK solution 1.5 mm inside every length limit (the room the
+safety bound needs near a limit).
 
 Usage: python benchmarks/bench_closed_loop.py [--seeds 10] [--moves 5] [--perturbed] [--platform N]
+       [--first-seed N] [--tare-s S] [--no-pid] [--json]
 """
 
 from __future__ import annotations
@@ -32,7 +38,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
 from softtwin import kinematics as kin  # noqa: E402
-from softtwin.move import SimSession  # noqa: E402
+from softtwin.move import TARE_S, SimSession  # noqa: E402
 from softtwin.robot import load_robot  # noqa: E402
 from softtwin.twin.plant import ActuatorParams  # noqa: E402
 
@@ -43,6 +49,25 @@ def targets_for(geo, seed: int, moves: int, platform: int | None):
     lo, hi = geo.flat_limits()
     k = geo.n_modules if platform is None else platform - 1
     return [kin.fk_lengths(geo, rng.uniform(lo, hi)).platform(k) for _ in range(moves)]
+
+
+#: Room [m] inside the limits that the safety bound needs near a limit (``limit_room_m``).
+ROOM_M = 1.5e-3
+
+
+def room_of(geo, target, platform: int | None) -> float:
+    """Largest room [m] of (0, 0.5, 1, 1.5, 2, 3) mm inside [length_min, length_max] that some IK
+    solution of ``target`` keeps on every actuator (a target at the edge of the workspace: 0)."""
+    from softtwin.control import boxed, solve_target
+
+    lo, hi = geo.flat_limits()
+    best = 0.0
+    for r in (0.5e-3, 1e-3, 1.5e-3, 2e-3, 3e-3):
+        ik = solve_target(boxed(geo, lo + r, hi - r), target, platform, (lo + hi) / 2, tries=12)
+        if ik.residual > 0.15e-3:
+            break
+        best = r
+    return best
 
 
 def perturbed_params(robot, seed: int):
@@ -63,22 +88,23 @@ def perturbed_params(robot, seed: int):
 
 
 def run(robot, controller: str, seeds: int, moves: int, platform: int | None, perturbed: bool = False,
-        after_s: float = 3.0, loop_args: dict | None = None) -> dict:
+        after_s: float = 3.0, loop_args: dict | None = None, tare_s: float = TARE_S, first_seed: int = 0) -> dict:
     geo = kin.Geometry.of(robot)
     lo, hi = geo.flat_limits()
     rows = []
     over = 0
     under = 0
     wall = time.perf_counter()
-    for seed in range(seeds):
+    for seed in range(first_seed, first_seed + seeds):
         sim_args = {"actuator_params": perturbed_params(robot, seed)} if perturbed else None
-        s = SimSession(robot, seed, controller, loop_args=loop_args, sim_args=sim_args)
+        s = SimSession(robot, seed, controller, loop_args=loop_args, sim_args=sim_args, tare_s=tare_s)
         n_log = len(s.sim.limit_log)
         for target in targets_for(geo, seed, moves, platform):
             inside = s.sim.lengths() >= lo - 1e-9
             r = s.move(target, platform, settle_after_s=after_s)
             rows.append((r.reached, r.time_s, r.true_error_m, r.pulses,
-                         r.status.iterations if r.status else 0, r.true_error_after_m))
+                         r.status.iterations if r.status else 0, r.true_error_after_m,
+                         room_of(geo, target, platform)))
             if r.min_length_m < lo.min() - 1e-4 and inside.all():
                 under += 1
         over += sum(1 for e in s.sim.limit_log[n_log:] if e.kind == "over_max")
@@ -88,7 +114,12 @@ def run(robot, controller: str, seeds: int, moves: int, platform: int | None, pe
         "moves": len(rows),
         "reached_share": float(a[:, 0].mean()),
         "true_error_median_mm": float(np.median(a[:, 2]) * 1e3),
+        "true_error_p99_mm": float(np.percentile(a[:, 2], 99) * 1e3),
         "true_error_max_mm": float(a[:, 2].max() * 1e3),
+        "over_3mm": int(np.sum(a[:, 2] > 3e-3)),
+        "interior_moves": int(np.sum(a[:, 6] >= ROOM_M - 1e-9)),
+        "interior_true_error_max_mm": float(a[a[:, 6] >= ROOM_M - 1e-9, 2].max() * 1e3),
+        "interior_over_3mm": int(np.sum((a[:, 2] > 3e-3) & (a[:, 6] >= ROOM_M - 1e-9))),
         "true_error_max_reached_mm": float(a[a[:, 0] > 0, 2].max() * 1e3) if a[:, 0].any() else float("nan"),
         "time_median_s": float(np.median(a[:, 1])),
         "time_p90_s": float(np.percentile(a[:, 1], 90)),
@@ -112,30 +143,40 @@ def main() -> None:
     ap.add_argument("--perturbed", action="store_true", help="also: twins whose actuators differ from the model")
     ap.add_argument("--no-pid", action="store_true", help="skip the PID baseline")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON")
+    ap.add_argument("--tare-s", type=float, default=TARE_S,
+                    help=f"IMU calibration window at the start of each twin (default {TARE_S} s; 0: none)")
+    ap.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
     ap.add_argument("--loop-args", default="{}", help="JSON keyword arguments for ClosedLoop (tuning)")
     args = ap.parse_args()
     robot = load_robot(args.robot)
     loop_args = json.loads(args.loop_args)
-    results = [run(robot, "model", args.seeds, args.moves, args.platform, loop_args=loop_args)]
+    kw = {"tare_s": args.tare_s, "first_seed": args.first_seed}
+    results = [run(robot, "model", args.seeds, args.moves, args.platform, loop_args=loop_args, **kw)]
     if not args.no_pid:
-        results.append(run(robot, "pid", args.seeds, args.moves, args.platform))
+        results.append(run(robot, "pid", args.seeds, args.moves, args.platform, **kw))
     if args.perturbed:
-        results.append(run(robot, "model", args.seeds, args.moves, args.platform, perturbed=True, loop_args=loop_args))
+        results.append(run(robot, "model", args.seeds, args.moves, args.platform, perturbed=True, loop_args=loop_args, **kw))
     if args.json:
         print(json.dumps(results, indent=2))
         return
     where = "tip" if args.platform is None else f"platform {args.platform}"
-    print(f"{robot.name}: {args.seeds} twins x {args.moves} moves of the {where} to reachable random targets, tolerance 3 mm")
-    head = (f"{'controller':26s} {'reached':>7s} {'true err med/max [mm]':>21s} {'time med/p90 [s]':>16s} "
-            f"{'pulses':>6s} {'iter med/max':>12s} {'err +3 s med/max':>16s} {'>max':>4s} {'<min':>4s} {'wall':>6s}")
+    print(f"{robot.name}: {args.seeds} twins x {args.moves} moves of the {where} to reachable random targets, tolerance 3 mm, "
+          f"IMU tare {args.tare_s:g} s")
+    head = (f"{'controller':26s} {'reached':>7s} {'true err med/p99/max [mm]':>25s} {'>3mm':>4s} {'time med/p90 [s]':>16s} "
+            f"{'pulses':>6s} {'iter med/max':>12s} {'err +3 s med/max':>16s} {'>max':>4s} {'<min':>4s} {'wall':>6s}"
+            f"  interior: moves, max [mm], >3mm")
     print(head)
     for r in results:
         print(f"{r['controller']:26s} {100 * r['reached_share']:6.0f}% "
-              f"{r['true_error_median_mm']:10.2f} / {r['true_error_max_mm']:5.2f}    "
+              f"{r['true_error_median_mm']:8.2f} / {r['true_error_p99_mm']:5.2f} / {r['true_error_max_mm']:5.2f} "
+              f"{r['over_3mm']:4d}    "
               f"{r['time_median_s']:6.2f} / {r['time_p90_s']:5.2f}   {r['pulses_median']:6.0f} "
               f"{r['iterations_median']:7.0f} / {r['iterations_max']:2d}  "
               f"{r['true_error_after_median_mm']:8.2f} / {r['true_error_after_max_mm']:5.2f} "
-              f"{r['over_max_events']:4d} {r['under_min_moves']:4d} {r['wall_s']:5.0f}s")
+              f"{r['over_max_events']:4d} {r['under_min_moves']:4d} {r['wall_s']:5.0f}s"
+              f"  {r['interior_moves']:4d} {r['interior_true_error_max_mm']:5.2f} {r['interior_over_3mm']:2d}")
+    print(f"interior: targets with an IK solution {ROOM_M * 1e3:g} mm inside every length limit (the room the "
+          "safety bound needs); the others need an actuator closer to a limit than the loop may take it")
 
 
 if __name__ == "__main__":

@@ -21,9 +21,13 @@ Measured inside the server (:class:`softtwin.server.core.LatencyLog`), on ``time
 The state rate is set to the telemetry rate (``--state-rate 50``): every cycle pushes a state.
 Target: p99 latency <= 2 ms.
 
+Alongside (``--reference-ms``, default 0.7: the server's median CPU time per state), a fourth
+process wakes at 50 Hz and spends that much CPU time: the wall time it took and how late it woke
+are the machine's own floor at that moment, which no server on it can beat.
+
 ::
 
-    .venv/bin/python benchmarks/bench_server_latency.py [--seconds 10] [--viewers 10] [--json]
+    .venv/bin/python benchmarks/bench_server_latency.py [--seconds 10] [--viewers 10] [--reference-ms 0.7] [--json]
 """
 
 from __future__ import annotations
@@ -70,8 +74,34 @@ def viewers_child(argv: list[str]) -> int:
     return 0
 
 
+def reference_child(argv: list[str]) -> int:
+    """The machine's own floor, measured alongside the server: at 50 Hz, wake up (a sleep to
+    the next 20 ms tick) and spend ``work_ms`` of CPU time (the server's median per state);
+    report the wall time that took and how late the wake-ups were, in ms."""
+    import numpy as np
+
+    seconds, work_s = float(argv[0]), float(argv[1]) * 1e-3
+    wall, late = [], []
+    t_next = time.monotonic() + 0.02
+    end = time.monotonic() + seconds
+    while t_next < end:
+        time.sleep(max(0.0, t_next - time.monotonic()))
+        t0 = time.monotonic()
+        late.append(t0 - t_next)
+        c0 = time.thread_time()
+        while time.thread_time() - c0 < work_s:
+            pass
+        wall.append(time.monotonic() - t0)
+        t_next += 0.02
+    pct = lambda a, q: float(np.percentile(np.asarray(a) * 1e3, q))  # noqa: E731
+    print(json.dumps({"work_ms": work_s * 1e3, "n": len(wall), "wall_p50": pct(wall, 50),
+                      "wall_p99": pct(wall, 99), "late_p50": pct(late, 50), "late_p99": pct(late, 99)}),
+          flush=True)
+    return 0
+
+
 def bench_robot(robot: Path, viewers: int, seconds: float, warmup_s: float = 1.5,
-                record: bool = True) -> dict:
+                record: bool = True, reference_ms: float = 0.7) -> dict:
     from softtwin.serve import build_parser, serve_async
 
     env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
@@ -110,10 +140,13 @@ def bench_robot(robot: Path, viewers: int, seconds: float, warmup_s: float = 1.5
     while len(svc.clients) < viewers and time.monotonic() < deadline + 10:
         time.sleep(0.02)
     time.sleep(warmup_s)
+    ref = subprocess.Popen([sys.executable, __file__, "--reference-child", str(seconds), str(reference_ms)],
+                           stdout=subprocess.PIPE, text=True, env=env) if reference_ms > 0 else None
     svc.latency.clear()
     time.sleep(seconds)
     stats = svc.latency.percentiles_ms((50, 99))
     counts = json.loads(child.communicate(timeout=30)[0])
+    reference = json.loads(ref.communicate(timeout=30)[0]) if ref is not None else None
     h.stop()
     t.join(10)
     twin.stdin.close()
@@ -128,7 +161,7 @@ def bench_robot(robot: Path, viewers: int, seconds: float, warmup_s: float = 1.5
         "latency_ms": stats["latency"], "age_ms": stats["age"], "cpu_ms": stats["cpu"],
         "wake_ms": stats["wake"],
         "viewer_states_min": min(counts["states"]), "loop_longest_gap_ms": svc.watchdog.longest_s * 1e3,
-        "load_avg_1min": os.getloadavg()[0], "cpus": os.cpu_count(),
+        "load_avg_1min": os.getloadavg()[0], "cpus": os.cpu_count(), "reference_ms": reference,
     }
 
 
@@ -242,16 +275,22 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == "--viewers-child":
         return viewers_child(argv[1:])
+    if argv and argv[0] == "--reference-child":
+        return reference_child(argv[1:])
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--viewers", type=int, default=10)
     p.add_argument("--robots", nargs="*", default=["robots/peter.toml", "robots/peter-9.toml"])
     p.add_argument("--json", action="store_true")
     p.add_argument("--no-record", action="store_true", help="without the MCAP recording (default: recording, as serve does)")
+    p.add_argument("--reference-ms", type=float, default=0.7, metavar="MS",
+                   help="alongside, a process doing MS of CPU work at 50 Hz measures the machine's own "
+                   "floor (wall time and wake-up lateness; 0: off)")
     p.add_argument("--safety", type=int, default=0, metavar="N",
                    help="also measure N e-stops and N heartbeat losses on the twin")
     a = p.parse_args(argv)
-    results = [bench_robot(REPO / r, a.viewers, a.seconds, record=not a.no_record) for r in a.robots]
+    results = [bench_robot(REPO / r, a.viewers, a.seconds, record=not a.no_record, reference_ms=a.reference_ms)
+               for r in a.robots]
     safety = bench_safety(a.safety) if a.safety else None
     if a.json:
         print(json.dumps({"latency": results, "safety": safety}, indent=1))
@@ -269,6 +308,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{W['p50']:9.3f}{W['p99']:9.3f}")
         ok &= L["p99"] <= 2.0
     print("target p99 <= 2 ms:", "met" if ok else "NOT met")
+    for r in results:
+        ref = r["reference_ms"]
+        if ref:
+            print(f"  meanwhile on this machine ({r['robot']}): {ref['work_ms']:.1f} ms of CPU work every 20 ms took "
+                  f"p50 {ref['wall_p50']:.2f} / p99 {ref['wall_p99']:.2f} ms of wall time; its wake-ups were late by "
+                  f"p50 {ref['late_p50']:.2f} / p99 {ref['late_p99']:.2f} ms (the floor any server here shares)")
     if safety:
         e1, e2, hb = (safety[k] for k in ("estop_to_firmware_ms", "estop_to_vent_state_ms",
                                           "heartbeat_close_after_last_message_ms"))

@@ -417,3 +417,33 @@ def test_an_imu_that_does_not_move_while_the_pulses_bend_its_module_stops_the_mo
     st = loop.status()
     assert st.mode == "failed" and st.reason.startswith("sensor frozen: IMU 1") and st.suspect == ("imu", 1)
     assert dev.calls[-1][0] == "CLOSE"
+
+
+def test_the_ik_keeps_room_inside_the_limits_where_redundancy_allows(robot):
+    """A tip target whose nearest solution has an actuator at length_max: the loop's IK finds
+    one with room inside the limits (the safety bound would hold a pulse at the limit back);
+    without the room it keeps the nearest one, at the limit."""
+    geo = kin.Geometry.of(robot)
+    target = kin.fk_lengths(geo, np.array([59.8, 50, 50, 53, 53, 53]) * MM).p_tip
+    solutions = {}
+    for room in (1.5 * MM, 0.0):
+        s = SimSession(robot, seed=2, loop_args={"limit_room_m": room})
+        assert s.loop.start(target, None, s.now, s.feed.estimate(s.now)).ok
+        ik = s.loop._solve(target, None, s.loop.estimated_lengths)
+        solutions[room] = ik
+        assert ik.residual <= 0.3 * (s.loop.tolerance_m - s.loop.margin_m)
+    lo, hi = s.loop.lo_cmd, s.loop.hi_cmd
+    roomy = solutions[1.5 * MM].lengths
+    assert np.all(roomy >= lo + 1.5 * MM - 1e-9) and np.all(roomy <= hi - 1.5 * MM + 1e-9)
+    assert np.any(solutions[0.0].lengths > hi - 0.5 * MM)  # the nearest solution: at the limit
+
+
+def test_a_target_only_reachable_at_a_limit_is_still_solved_there(robot):
+    """Module 1's platform has no redundancy: its one solution at the limit is kept."""
+    geo = kin.Geometry.of(robot)
+    target = kin.fk_lengths(geo, np.array([59.5, 50, 50, 50, 50, 50]) * MM).platform(0)
+    s = SimSession(robot, seed=2)
+    assert s.loop.start(target, 1, s.now, s.feed.estimate(s.now)).ok
+    ik = s.loop._solve(target, 1, s.loop.estimated_lengths)
+    assert ik.residual <= 0.1 * (s.loop.tolerance_m - s.loop.margin_m)
+    assert ik.lengths[0] > s.loop.hi_cmd[0] - 1.5 * MM

@@ -165,7 +165,9 @@ def test_an_edit_that_lowers_length_max_below_an_actuator_lets_the_next_move_ven
     from softtwin.robot import default_robot_path, load_robot
 
     robot = load_robot(default_robot_path())
-    s = SimSession(robot, seed=3, preroll_s=1.0)
+    # venting 11.5 mm down to the vent floor of a freshly stretched actuator, which a vent only
+    # approaches, takes 25-35 s: more than the default 30 s time-out
+    s = SimSession(robot, seed=3, preroll_s=1.0, loop_args={"timeout_s": 60.0})
     geo = kin.Geometry.of(robot)
     assert s.move(_tip(geo, [58, 47, 47, 46.5, 46.5, 46.5])).reached
     assert s.sim.lengths()[0] > 0.055  # 8 mm beyond the limit about to be set

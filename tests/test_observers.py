@@ -154,3 +154,32 @@ def test_the_incremental_chain_recomputes_from_the_lowest_changed_module(peter):
         h, r, p = (np.array(c) for c in zip(*rows))
         whole = kin.cc_from_sensors(geo, h, r, p)  # the vectorised model agrees
         assert np.allclose(chain.pose(rows).p_tip, whole.p_tip, atol=1e-12)
+
+
+def test_an_observer_adopts_the_tare_of_the_one_it_replaces(peter):
+    """An edited description gets a new observer: it keeps the IMU calibration taken at rest
+    instead of calibrating again on a robot that is bent by now."""
+    geo = kin.Geometry.of(peter)
+    t = np.arange(0, 4, 0.01)
+    L = np.tile(geo.flat_limits()[0], (len(t), 1))
+    L[t > 2, 0] += 0.008
+    truth = kin.fk_lengths(geo, L)
+    tof, roll, pitch = kin.sensor_readings(geo, truth)
+    roll, pitch = roll + np.deg2rad(0.8), pitch - np.deg2rad(0.6)
+    old = make_observer("cc", peter, 1.0)
+    assert old.taring
+    half = len(t) // 2 + 50  # past the bend
+    for k in range(half):
+        old.update(t[k], tof[k], roll[k], pitch[k])
+    assert not old.taring
+    adopted, fresh = make_observer("cc", peter, 1.0), make_observer("cc", peter, 1.0)
+    adopted.adopt_tare(old)
+    assert not adopted.taring
+    for k in range(half, len(t)):
+        a = adopted.update(t[k], tof[k], roll[k], pitch[k])
+        f = fresh.update(t[k], tof[k], roll[k], pitch[k])
+    assert np.linalg.norm(a.pose.p_tip - truth.p_tip[-1]) < 2e-5
+    assert np.linalg.norm(f.pose.p_tip - truth.p_tip[-1]) > 1e-3  # calibrated on the bent robot
+    nine = load_robot(Path(__file__).resolve().parents[1] / "robots" / "peter-9.toml")
+    with pytest.raises(ValueError, match="adopt_tare: 2 modules, this observer has 9"):
+        make_observer("cc", nine, 1.0).adopt_tare(old)

@@ -513,12 +513,21 @@ class ClosedLoop:
     gain_sigma_unknown : float
         The same before it has been measured (the spread of real actuators: strokes +-10 %,
         fill time constants +-30 %).
+    limit_gain_sigma : float
+        The same for the safety bound once measured (at least ``gain_sigma``): a gain measured
+        on a long fill underestimates a short one of a fast-filling actuator (the perturbed
+        twin: learned 1.05 where a short fill gives 1.3).
     drift_sigma_m : float [m / sqrt(s)]
         Slow drift of the mismatch (process noise per sqrt(second)).
     rest_band_m : float [m]
         When the model starts, actuators observed shorter than rest + this are taken as vented.
     limit_margin_m : float [m]
         Commanded lengths stay this far inside [length_min, length_max].
+    limit_room_m, limit_room_max_m : float [m]
+        The IK first looks for lengths this far inside the limits (the safety bound keeps a
+        pulse ``limit_sigmas`` standard deviations short of a limit: a solution at the limit
+        would end short of its target); the room doubles up to ``limit_room_max_m`` each cycle
+        the bound held a pulse back. Without such a solution: the limits (``limit_margin_m``).
     floor_margin_m : float [m]
         The IK first looks for lengths at least this far above each actuator's vent floor
         (the first-cycle set keeps a stretched actuator from venting back to rest; near the
@@ -584,10 +593,13 @@ class ClosedLoop:
         obs_sigma_m: float = 1.0e-3,
         gain_sigma: float = 0.08,
         gain_sigma_unknown: float = 0.2,
+        limit_gain_sigma: float = 0.12,
         drift_sigma_m: float = 0.05e-3,
         rest_band_m: float = 2.5e-3,
         limit_margin_m: float = 0.2e-3,
         floor_margin_m: float = 1.5e-3,
+        limit_room_m: float = 1.5e-3,
+        limit_room_max_m: float = 4e-3,
         deadband_m: float = 0.25e-3,
         min_pulse_s: float = 0.005,
         bias_allow_m: float = 0.0,
@@ -595,8 +607,8 @@ class ClosedLoop:
         jump_max_m: float = 4e-3,
         frozen_bend_m: float = 1.5e-3,
         limit_sigmas: float = 3.0,
-        confidence: float = 2.0,
-        max_extra_windows: int = 3,
+        confidence: float = 3.0,
+        max_extra_windows: int = 6,
         hold: bool = False,
         clock=None,
     ):
@@ -628,6 +640,8 @@ class ClosedLoop:
         self.fill_margin_s = float(fill_margin_s)
         self.max_total_s = max(float(max_total_s), self.pulse_max_s)
         self.floor_margin_m = float(floor_margin_m)
+        self.limit_room_m = float(limit_room_m)
+        self.limit_room_max_m = max(float(limit_room_max_m), self.limit_room_m)
         self._chain: dict[int, list] = {}  # actuator -> [valve, planned end, next send] of a long opening
         self.lag_s = float(lag_s)
         self.window_s = float(window_s)
@@ -635,6 +649,7 @@ class ClosedLoop:
         self.obs_sigma_m = float(obs_sigma_m)
         self.gain_sigma = float(gain_sigma)
         self.gain_sigma_unknown = float(gain_sigma_unknown)
+        self.limit_gain_sigma = float(limit_gain_sigma)
         self.drift_sigma_m = float(drift_sigma_m)
         self.rest_band_m = float(rest_band_m)
         self.deadband_m = float(deadband_m)
@@ -832,6 +847,7 @@ class ClosedLoop:
         self.reason = ""
         self.suspect = None
         self._errors: list[float] = []
+        self._room_m = self.limit_room_m  # IK room inside the limits (grows when pulses are held back)
         self._extra_windows = 0  # windows looked again before declaring reached
         self._held_windows = 0  # windows waited while the safety bound held every pulse back
 
@@ -1014,23 +1030,43 @@ class ClosedLoop:
         them shifted up and down by 3 and 6 mm, and keeps the nearest solution unless another needs
         20 % less valve time (venting is slower than filling). ``full``: the whole length range,
         nearest solution only (the workspace of the description, for :meth:`start`).
+
+        Before all that it looks for lengths that keep room inside the limits: the safety
+        bound (:meth:`_durations`) holds every pulse ``limit_sigmas`` standard deviations short
+        of a limit, so a solution at the limit ends 1-2 mm short of its target ("held back").
+        The room is ``limit_room_m`` and doubles (up to ``limit_room_max_m``) each cycle the bound
+        held a pulse back; with redundancy most targets have such a solution. One that keeps
+        room may miss the target by 0.3 of the acceptance (0.45 mm of 1.5 mm); without one,
+        the limits themselves.
         """
         start = np.clip(l_hat, self.lo_cmd, self.hi_cmd)
         if full:
             return solve_target(self.geo_ik, target, platform, start)
         accept = 0.1 * (self.tolerance_m - self.margin_m)
+        # with room inside the limits a solution may miss by a little more: 0.45 mm of a
+        # 1.5 mm acceptance, where the one at the limit would stop 1-2 mm short (held back)
+        accept_room = 0.3 * (self.tolerance_m - self.margin_m)
         floor = self.model.vent_floor()
         best = None
-        for margin in (self.floor_margin_m, 0.3e-3):
-            lo = np.maximum(self.lo_cmd, np.minimum(floor + margin, start))
-            geo = boxed(self.geo, lo, self.hi_cmd) if np.any(lo > self.lo_cmd + 1e-9) else self.geo_ik
-            ik = solve_target(geo, target, platform, start)
-            if ik.residual <= accept:
+        # from the room grown so far down to the base room, in 0.5 mm steps
+        rooms = [self._room_m - k * 0.5e-3 for k in range(int((self._room_m - self.limit_room_m) / 0.5e-3 + 1e-6) + 1)]
+        rooms = sorted({max(r, self.limit_room_m) for r in rooms} | {self.limit_room_m}, reverse=True)
+        stages = [(r, m) for r in rooms for m in (self.floor_margin_m, 0.3e-3)] + [(0.0, self.floor_margin_m), (0.0, 0.3e-3)]
+        for room, margin in stages:
+            edge = np.where(np.arange(self.geo.n_actuators) < self.n_free, room, 0.0)
+            lo_b, hi_b = self.lo_cmd + edge, self.hi_cmd - edge
+            lo = np.maximum(lo_b, np.minimum(floor + margin, start))
+            if np.any(lo > hi_b):
+                continue
+            geo = boxed(self.geo, lo, hi_b) if (room > 0 or np.any(lo > self.lo_cmd + 1e-9)) else self.geo_ik
+            s0 = np.clip(start, lo, hi_b)
+            ik = solve_target(geo, target, platform, s0)
+            if ik.residual <= (accept_room if room > 0 else accept):
                 if self.n_free > 3:  # redundant: try nearby alternatives
                     cost = self._time_cost(ik.lengths, l_hat)
                     for shift in (3e-3, -3e-3, 6e-3, -6e-3):
-                        alt = kin.inverse_kinematics(geo, target, self.k, np.clip(start + shift, lo, self.hi_cmd))
-                        if alt.residual <= accept:
+                        alt = kin.inverse_kinematics(geo, target, self.k, np.clip(start + shift, lo, hi_b))
+                        if alt.residual <= max(accept, ik.residual):
                             c = self._time_cost(alt.lengths, l_hat)
                             if c < 0.8 * cost:
                                 ik, cost = alt, c
@@ -1122,6 +1158,8 @@ class ClosedLoop:
         valve = np.where(free, valve, 0)
         g = np.where(valve == Valve.VENT, self.gain[1], self.gain[0])
         T = self._durations(valve, goal, g, H)
+        if self._capped.any():  # the bound held a pulse back: look for lengths farther inside next cycle
+            self._room_m = min(2.0 * self._room_m, self.limit_room_max_m)
         # the firmware's fill counter: never run into it
         room = self.budget.room_s() - self.fill_margin_s
         over = (valve == Valve.INFLATE) & (T > room)
@@ -1232,12 +1270,18 @@ class ClosedLoop:
         n = np.arange(model.n)
         b = self.bias
         known = self.gain_known[np.where(valve == Valve.VENT, 1, 0), n]
-        sg = np.where(known, self.gain_sigma, self.gain_sigma_unknown)
+        sg = np.where(known, max(self.gain_sigma, self.limit_gain_sigma), self.gain_sigma_unknown)
         P = np.where(np.isfinite(self.bias_var), self.bias_var, self.obs_sigma_m ** 2)
         fill, vent = valve == Valve.INFLATE, valve == Valve.VENT
         allow = self.bias_allow_m
         k = self.limit_sigmas
-        factor = g * (1.0 + 2.0 * sg)  # to turn an excess into a smaller goal
+        # the bound takes a learned gain below 1 as 1: a gain learned from a few noisy windows
+        # can be 25 % low (0.88 for a true 1.10 on a perturbed twin), and a pulse near the limit
+        # must not trust it; the aim does (accuracy)
+        gb = np.maximum(g, 1.0)
+        factor = gb * (1.0 + 2.0 * sg)  # to turn an excess into a smaller goal
+        rest = model.rest
+        g_model = np.where(self.gain_known[0], self.gain[0], 1.0)
         goal = np.asarray(goal, float)
         self._capped = np.zeros(model.n, bool)
 
@@ -1251,9 +1295,13 @@ class ClosedLoop:
             up = np.maximum(sim["end"], sim["inf"]) - sim["free_end"]  # extremum of a fill
             down = np.minimum(sim["end"], sim["inf"]) - sim["free_end"]  # of a vent
             # k sigma of the estimate, two of the gain (sigma_g is a spread, not a normal error)
-            top = np.maximum(sim["free_end"] + b + g * up + np.sqrt(k * k * P + (2.0 * sg * g * up) ** 2),
-                             sim["free_end"] + up - allow)
-            bottom = np.minimum(sim["free_end"] + b + g * down - np.sqrt(k * k * P + (2.0 * sg * g * down) ** 2),
+            # the model's: its elongation scaled by the measured fill gain (a weaker actuator
+            # than the table: the commands alone take it less far; a constant sensor offset
+            # does not change the gain, which is learned from changes)
+            model_top = rest + g_model * (sim["free_end"] + up - rest)
+            top = np.maximum(sim["free_end"] + b + gb * up + np.sqrt(k * k * P + (2.0 * sg * gb * up) ** 2),
+                             model_top - allow)
+            bottom = np.minimum(sim["free_end"] + b + gb * down - np.sqrt(k * k * P + (2.0 * sg * gb * down) ** 2),
                                 sim["free_end"] + down + allow)
             return np.where(fill, top - self.hi, np.where(vent, self.lo - bottom, -1.0))  # > 0: crosses
 

@@ -33,10 +33,13 @@ import numpy as np
 from .control import ClosedLoop, MoveStatus, PIDLoop
 from .robot import Robot
 
-__all__ = ["SensorFeed", "SimSession", "MoveResult", "parse_target_mm", "register", "run", "main"]
+__all__ = ["TARE_S", "SensorFeed", "SimSession", "MoveResult", "parse_target_mm", "register", "run", "main"]
 
 #: The twin is observed this long before a move starts [s].
 PREROLL_S = 3.0
+#: The twin starts vented and straight, its IMUs' calibration pose: the observer takes the mean
+#: IMU reading of the first TARE_S of telemetry as straight (inside the pre-roll) [s].
+TARE_S = 1.5
 #: Loop period of the simulated server [s] (the controller's update rate).
 LOOP_PERIOD_S = 0.02
 
@@ -119,6 +122,7 @@ class SensorFeed:
             name = getattr(self.observer, "name", "cc")
             observer = make_observer(name if name in OBSERVERS else "cc", robot)
         old = self.observer
+        observer.adopt_tare(old)  # the same IMUs: not calibrated again on a robot that may be bent
         self.robot = robot
         self.observer = observer
         self._estimate = None
@@ -202,7 +206,9 @@ class SimSession:
     """
 
     def __init__(self, robot: Robot, seed: int = 0, controller: str = "model", loop_args: dict | None = None,
-                 sim_args: dict | None = None, preroll_s: float = PREROLL_S, device_args: dict | None = None):
+                 sim_args: dict | None = None, preroll_s: float = PREROLL_S, device_args: dict | None = None,
+                 tare_s: float = TARE_S):
+        from .observers import make_observer
         from .twin.clock import VirtualClock
         from .twin.device import VirtualDevice
         from .twin.robot import SimulatedRobot
@@ -210,7 +216,7 @@ class SimSession:
         self.robot = robot
         self.clock = VirtualClock()
         sim = SimulatedRobot(robot, seed, t0_s=self.clock.now(), **(sim_args or {}))
-        self.feed = SensorFeed(robot)
+        self.feed = SensorFeed(robot, make_observer("cc", robot, min(tare_s, preroll_s)))
         self.device = VirtualDevice(robot, seed, self.clock, sim=sim, on_telemetry=self.feed.on_sample,
                                     **(device_args or {}))
         if not self.device.open():
@@ -369,6 +375,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--tolerance-mm", type=float, default=3.0, metavar="T", help="tolerance [mm] (default 3)")
     p.add_argument("--timeout-s", type=float, default=30.0, metavar="S", help="time-out [s] (default 30)")
     p.add_argument("--seed", type=int, default=0, help="twin seed (default 0)")
+    p.add_argument("--tare-s", type=float, default=TARE_S, metavar="S",
+                   help=f"IMU calibration window at the start, the twin resting straight (default {TARE_S}; 0: none)")
     p.add_argument("--controller", choices=("model", "pid"), default="model",
                    help="model (default: feed-forward + feedback) or pid (the paper's)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
@@ -394,6 +402,8 @@ def run(args) -> int:
         return bad(f"--tolerance-mm: must be > 0, got {args.tolerance_mm}")
     if not (math.isfinite(args.timeout_s) and args.timeout_s > 0):
         return bad(f"--timeout-s: must be > 0, got {args.timeout_s}")
+    if not (math.isfinite(args.tare_s) and 0 <= args.tare_s < PREROLL_S):
+        return bad(f"--tare-s: must be within [0, {PREROLL_S:g}) s (the rest before the move), got {args.tare_s}")
     try:
         robot = load_robot(args.robot or default_robot_path())
     except RobotError as e:
@@ -401,7 +411,7 @@ def run(args) -> int:
     if args.platform is not None and not 1 <= args.platform <= robot.n_modules:
         return bad(f"--platform: expected 1..{robot.n_modules} (omit it for the tip), got {args.platform}")
     session = SimSession(robot, args.seed, args.controller,
-                         {"tolerance_m": args.tolerance_mm * 1e-3, "timeout_s": args.timeout_s})
+                         {"tolerance_m": args.tolerance_mm * 1e-3, "timeout_s": args.timeout_s}, tare_s=args.tare_s)
     result = session.move(target, args.platform)
     if args.json:
         print(json.dumps(result.as_json()))

@@ -111,7 +111,10 @@ class Observer:
     local_1 = None
 
     # --- online ------------------------------------------------------------------------------
-    def reset(self) -> None:
+    def reset(self, keep_tare: bool = False) -> None:
+        """Forget the filters and the held angles. ``keep_tare``: keep the IMU calibration (its
+        window so far, its pose once taken): the same IMUs after a link reconnection."""
+        kept = (self.t0, self._tare_sum, self.R_tare) if keep_tare else None
         M = self.geo.n_modules
         self.filters = [self.make_filter() for _ in range(M)]
         self.roll = np.full(M, np.nan)
@@ -122,6 +125,8 @@ class Observer:
         self.R_tare = None  # (M, 3, 3): rotation of each IMU's calibration pose, once known
         self.tof_implausible = np.zeros(M, bool)
         self._chain = kin.Chain1(self.geo, type(self).local_1) if type(self).local_1 is not None else None
+        if kept is not None:
+            self.t0, self._tare_sum, self.R_tare = kept
 
     def update(self, t, tof=None, roll=None, pitch=None, estimate: bool = True) -> Estimate | None:
         """Fuse the readings of one time step.
@@ -193,6 +198,23 @@ class Observer:
             return 0
         return self._chain.run(rows + [None] * (self.geo.n_modules - upto), upto)
 
+    @property
+    def taring(self) -> bool:
+        """True while the IMU calibration window is open (``tare_s`` > 0 and no calibration
+        pose taken yet): the robot must rest, straight, until it closes."""
+        return self.tare_s > 0 and self.R_tare is None
+
+    def adopt_tare(self, other: "Observer") -> None:
+        """Take over another observer's IMU calibration (the same IMUs under an edited
+        description): its window, its sums so far, its calibration pose once taken. A new
+        observer must not calibrate again on a robot that may be bent by now."""
+        if other.geo.n_modules != self.geo.n_modules:
+            raise ValueError(f"adopt_tare: {other.geo.n_modules} modules, this observer has {self.geo.n_modules}")
+        self.tare_s = other.tare_s
+        self.t0 = other.t0
+        self._tare_sum = other._tare_sum.copy()
+        self.R_tare = None if other.R_tare is None else other.R_tare.copy()
+
     def _tare_online(self, r, p):
         if self.R_tare is None and self.t - self.t0 < self.tare_s:
             n = kin.normal_from_roll_pitch(r, p)
@@ -212,13 +234,16 @@ class Observer:
         return Estimate(self.t, pose, h, self.roll.copy(), self.pitch.copy(), valid, self.tof_implausible.copy())
 
     # --- offline -----------------------------------------------------------------------------
-    def observe(self, t, tof, roll, pitch) -> tuple[kin.Pose, np.ndarray]:
+    def observe(self, t, tof, roll, pitch, keep_tare: bool = False) -> tuple[kin.Pose, np.ndarray]:
         """Observe a whole log at once; the result equals calling :meth:`update` row by row.
 
         Parameters
         ----------
         t : ndarray (T,) [s]
         tof, roll, pitch : ndarray (T, M) [m, rad, rad], NaN where a sensor gave no reading.
+        keep_tare : bool
+            Start from this observer's IMU calibration (:meth:`adopt_tare`, or an earlier part
+            of the same session) instead of calibrating on the log's first ``tare_s``.
 
         Returns
         -------
@@ -227,7 +252,7 @@ class Observer:
         height : ndarray (T, M) [m]
             Filtered heights.
         """
-        self.reset()
+        self.reset(keep_tare)
         t = np.asarray(t, dtype=float)
         tof = np.asarray(tof, dtype=float)
         T, M = tof.shape
@@ -243,11 +268,14 @@ class Observer:
                 col[k] = f.x
             height[:, i] = _hold(col)
         roll, pitch = np.asarray(roll, dtype=float), np.asarray(pitch, dtype=float)
-        if self.tare_s > 0 and T:
-            self.t0 = t[0]
-            window = t - t[0] < self.tare_s
+        if self.tare_s > 0 and T and self.R_tare is not None:  # calibrated before this log
+            roll, pitch = _untare(self.R_tare, roll, pitch)
+        elif self.tare_s > 0 and T:
+            if not np.isfinite(self.t0):
+                self.t0 = t[0]
+            window = t - self.t0 < self.tare_s
             n = kin.normal_from_roll_pitch(roll[window], pitch[window])
-            sums = np.zeros((M, 3))
+            sums = self._tare_sum.copy()
             for row in np.where(np.isfinite(n), n, 0.0):  # summed in row order, as online
                 sums += row
             if (~window).any():

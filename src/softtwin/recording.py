@@ -159,7 +159,9 @@ _T = {"t_s": {**_NUM, "description": "observer time [s] (firmware sample time, c
 SOFTTWIN_SCHEMAS: dict[str, dict] = {
     "softtwin.Robot": _obj("softtwin.Robot", "The robot description in force (TOML keys, _mm)", {
         "revision": {"type": "integer"}, "robot": {"type": "object"},
-        "source": {"type": "string"}}, ("revision", "robot")),
+        "source": {"type": "string"},
+        "tare_s": {**_NUM, "description": "IMU calibration window of the observer at the start [s] (0: none)"}},
+        ("revision", "robot")),
     "softtwin.TofSample": _obj("softtwin.TofSample", "One TOF frame", {
         "module": {"type": "integer"}, "distance_m": _NUM_OR_NULL, "status": {"type": "integer"},
         "fw_t_s": {**_NUM, "description": "firmware sample time [s] (unwrapped)"}, **_T,

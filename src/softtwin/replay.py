@@ -9,7 +9,8 @@ table, as ``softtwin experiment`` does (:func:`softtwin.evaluation.error_table`)
 
 The robot description is the one recorded (``/robot``; a geometry edit starts a new segment),
 unless ``--robot`` overrides it. A link reconnection (a new ``epoch``) resets the observer, as
-it did online.
+it did online; its IMU calibration (``tare_s`` of the first ``/robot``: the robot at rest for
+that long at the start) is taken once and kept across edits and reconnections, as online.
 
 ::
 
@@ -151,6 +152,8 @@ def replay_file(path: str | Path, observer: str | None = None, robot=None) -> Re
         for t_ns, m in robots[1:]:
             bounds.append((t_ns, robot_from_dict(m["robot"], f"{path} /robot")))
     source = "observer/input" if inputs else "sensors"
+    tare_s = float(robots[0][1].get("tare_s", 0.0)) if robots else 0.0  # the server's IMU calibration
+    prev = None
     all_t, all_tip, all_est, n_seg = [], [], [], 0
     for k, (start_ns, rob) in enumerate(bounds):
         end_ns = bounds[k + 1][0] if k + 1 < len(bounds) else math.inf
@@ -176,8 +179,12 @@ def replay_file(path: str | Path, observer: str | None = None, robot=None) -> Re
             raise ValueError(f"{path}: sensor rows have {tof.shape[1]} modules, the robot {M}")
         cuts = np.flatnonzero(np.diff(epoch)) + 1
         for a, b in zip(np.r_[0, cuts], np.r_[cuts, t.size]):
-            obs = make_observer(name, rob)
-            pose, _ = obs.observe(t[a:b], tof[a:b], roll[a:b], pitch[a:b])
+            obs = make_observer(name, rob, tare_s)
+            carried = prev is not None and prev.geo.n_modules == M
+            if carried:  # as the server: the calibration survives edits and reconnections
+                obs.adopt_tare(prev)
+            pose, _ = obs.observe(t[a:b], tof[a:b], roll[a:b], pitch[a:b], keep_tare=carried)
+            prev = obs
             all_t.append(t[a:b])
             all_tip.append(pose.p_tip)
             n_seg += 1

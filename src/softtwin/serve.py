@@ -59,6 +59,10 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="make (once, cached) a self-signed certificate for localhost and this machine's addresses")
     p.add_argument("--observer", default=DEFAULT_OBSERVER, choices=list(OBSERVERS),
                    help=f"observer (default {DEFAULT_OBSERVER}; rigid = the paper's)")
+    p.add_argument("--tare-s", type=float, default=None, metavar="S",
+                   help="IMU calibration pose: the robot rests vented and straight for the first S "
+                   "seconds of telemetry (the IMUs' mounting offsets are removed; moves wait for it). "
+                   "Default 1.5 with the twin (it starts so), 0 (off) with --serial")
     rec = p.add_mutually_exclusive_group()
     rec.add_argument("--record", metavar="DIR", default="recordings",
                      help="folder of the session recordings (MCAP; default ./recordings)")
@@ -162,7 +166,10 @@ async def serve_async(args, ready=None, config_overrides: dict | None = None) ->
         raise ValueError("--legacy needs --serial PORT (the twin speaks protocol v1)")
     robot = load_robot(args.robot or default_robot_path())
     token = args.token or secrets.token_urlsafe(24)
-    config = ServerConfig(token=token, state_rate_hz=args.state_rate, observer=args.observer,
+    from .move import TARE_S as SIM_TARE_S
+
+    tare_s = args.tare_s if args.tare_s is not None else (SIM_TARE_S if args.serial is None else 0.0)
+    config = ServerConfig(token=token, state_rate_hz=args.state_rate, observer=args.observer, tare_s=tare_s,
                           allowed_origins=tuple(args.allow_origin), **(config_overrides or {}))
     ssl_ctx = _ssl_context(args)
     twin = None

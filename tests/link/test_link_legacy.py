@@ -80,9 +80,11 @@ def test_legacy_commands_use_valves_0_to_5_and_are_unconfirmed(board, legacy):
     assert "no acknowledgement" in r.detail
     assert legacy.vent(2, 1, 0.7).ok
     assert legacy.inflate(1, 0, 0.05).ok
-    assert wait_for(lambda: len(board.lines()) >= 3)
-    cmds = [ln.strip() for ln in board.lines() if ln.strip() != b"M"]
-    assert cmds == [b"f,4,200", b"e,4,700", b"f,0,50"]
+    def commands():  # the legacy polls ("M") come in between
+        return [ln.strip() for ln in board.lines() if ln.strip() != b"M"]
+
+    assert wait_for(lambda: len(commands()) >= 3)
+    assert commands() == [b"f,4,200", b"e,4,700", b"f,0,50"]
 
 
 def test_legacy_vent_shorter_than_3_5_times_the_fill_is_refused(board, legacy):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 
 from server_helpers import reachable_tip_mm
 
@@ -250,3 +251,54 @@ def test_a_heartbeat_naming_another_move_stops_the_running_one(server, clients):
     ev = op.recv_until(lambda m: m["type"] == "event" and m["kind"] != "move_started", 2)
     assert ev["kind"] == "stopped" and ev["data"] == {"move_id": "a", "heartbeat_move": "b"}
     assert wait_lines(server.twin, time.monotonic() - 0.5, {"CLOSE"})
+
+
+def test_the_twin_is_tared_before_a_move_and_the_tare_survives_a_geometry_edit(make_server, clients):
+    """``serve --sim`` tares the IMUs on the first 1.5 s of telemetry (the twin starts vented
+    and straight): the state is not valid and moves are refused until then; a new observer
+    (after an edit) keeps that calibration."""
+    srv = make_server("--tare-s", "1.0")
+    op = clients(srv, "operator")
+    t_ready = time.monotonic()
+    first = op.state(lambda s: s["link"] == "ready")
+    assert not first["valid"] and srv.service.observer.taring
+    op.send({"type": "move", "position_mm": reachable_tip_mm(srv.service.robot, NEAR)})
+    e = op.recv_until(lambda m: m["type"] in ("error", "event") and m.get("kind") != "geometry")
+    assert e["type"] == "error" and e["code"] == "not_ready", e
+    op.state(lambda s: s["valid"], timeout=5)
+    assert time.monotonic() - t_ready > 0.5 and not srv.service.observer.taring
+    R = srv.service.observer.R_tare.copy()
+    robot = srv.service.robot.to_dict()
+    robot["modules"][1]["radius_mm"] = 32.0
+    op.send({"type": "set_geometry", "robot": robot})
+    op.recv_until(lambda m: m["type"] == "event" and m["kind"] == "geometry")
+    assert srv.service.observer.robot.modules[1].radius == pytest.approx(0.032)  # the new observer
+    assert not srv.service.observer.taring and np.array_equal(srv.service.observer.R_tare, R)
+    assert op.state()["valid"]  # not calibrating again: valid at once
+
+
+def test_the_imu_calibration_survives_a_reconnection_and_replays_as_recorded(make_server, clients, tmp_path):
+    """After a serial unplug the observer starts again but keeps its calibration (the robot may
+    be bent by then); ``softtwin replay`` does the same and gives the recorded estimates."""
+    from pathlib import Path
+
+    from softtwin.replay import replay_file
+
+    srv = make_server("--tare-s", "0.8", record=True)
+    op = clients(srv, "operator")
+    op.state(lambda s: s["valid"], timeout=5)
+    R = srv.service.observer.R_tare.copy()
+    start_move(op, srv, FAR)
+    time.sleep(0.8)  # bent
+    srv.twin.unplug()
+    op.state(lambda s: s["link"] == "unknown", 3)
+    time.sleep(0.2)
+    srv.twin.replug()
+    s = op.state(lambda s: s["valid"], 5)  # valid again without a new calibration window
+    assert np.array_equal(srv.service.observer.R_tare, R)
+    time.sleep(0.5)
+    op.close()
+    srv.stop()
+    (rec,) = sorted(Path(tmp_path / "rec").glob("*.mcap"))
+    st = replay_file(rec).stats()
+    assert st["segments"] >= 2 and st["vs_recorded_mm"]["max"] < 1e-6  # the reconnection: a new one

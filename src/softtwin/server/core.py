@@ -90,6 +90,10 @@ class ServerConfig:
     stall_s : float
         Event-loop stall that closes the valves (0.3).
     observer : str
+    tare_s : float
+        IMU calibration pose [s]: the robot rests vented and straight for the first ``tare_s``
+        of telemetry, whose mean IMU reading is taken as straight (the IMUs' mounting offsets
+        removed); the state is not valid, and moves are refused, until then. 0: no tare.
     workspace_samples : int
         Reachable positions per platform in the ``robot`` message (0: none).
     allowed_origins : tuple of str
@@ -110,6 +114,7 @@ class ServerConfig:
     move_timeout_s: float = 60.0
     stall_s: float = 0.3
     observer: str = DEFAULT_OBSERVER
+    tare_s: float = 0.0
     workspace_samples: int = 64
     allowed_origins: tuple = ()
 
@@ -120,6 +125,8 @@ class ServerConfig:
             raise ValueError(f"observer {self.observer!r} is not one of {', '.join(OBSERVERS)}")
         if not self.token:
             raise ValueError("token must not be empty")
+        if not 0.0 <= self.tare_s <= 60.0:
+            raise ValueError(f"tare_s {self.tare_s} must be within 0..60 s")
 
 
 class LatencyLog:
@@ -310,7 +317,7 @@ class RobotService:
         self.revision = 0
         self.geo = kin.Geometry.of(robot)
         self.observer_name = self.config.observer
-        self.observer = make_observer(self.observer_name, robot)
+        self.observer = make_observer(self.observer_name, robot, self.config.tare_s)
         self._workspace = self._compute_workspace()
         # link
         self.link = None
@@ -397,7 +404,7 @@ class RobotService:
         self._tasks.append(asyncio.create_task(self._ticker(), name="ticker"))
         self._tasks.append(asyncio.create_task(self._state_timer(), name="state-timer"))
         self._record("/robot", {"revision": self.revision, "robot": self.robot.to_dict(),
-                                "source": self.robot.source})
+                                "source": self.robot.source, "tare_s": self.config.tare_s})
         self._record_event("server", f"softtwin {__version__} started: {self.robot.name}, "
                            f"{self.robot.n_modules} modules, observer {self.observer_name}")
         if self.inbox_pending():
@@ -497,7 +504,7 @@ class RobotService:
             self._pend_roll = self._pend_pitch = None
             self._pend_t, self._pend_since = -math.inf, None
             self._fed = False
-            self.observer.reset()
+            self.observer.reset(keep_tare=True)  # the same IMUs: a robot bent by now is not "straight"
             self._epoch += 1
             self.sensors = _Sensors(self.robot.n_modules)
             self.estimate = None
@@ -705,7 +712,8 @@ class RobotService:
         tof_fresh = 1.0  # the firmware reports a silent TOF as TIMEOUT after 0.42 s itself
         imu_fresh = 0.5  # 25 telemetry periods at 50 Hz
         tof_ok, imu_ok = s.ok_now()
-        ok = (self.link_state == READY and est is not None and est.valid
+        taring = self.observer.taring
+        ok = (self.link_state == READY and est is not None and est.valid and not taring
               and all(tof_ok) and all(imu_ok)
               and all(now - t < tof_fresh for t in s.tof_t) and all(now - t < imu_fresh for t in s.imu_t)
               and bool(np.all(np.isfinite(est.pose.p_tip))))
@@ -1603,7 +1611,8 @@ class RobotService:
             else:
                 self.target.preview = None
                 self._schedule_ik()
-        self._record("/robot", {"revision": self.revision, "robot": robot.to_dict(), "source": "set_geometry"})
+        self._record("/robot", {"revision": self.revision, "robot": robot.to_dict(), "source": "set_geometry",
+                                "tare_s": self.config.tare_s})
         text = self._robot_message()
         for c in list(self.clients.values()):
             c.enqueue(text)
@@ -1612,7 +1621,9 @@ class RobotService:
         """A new observer, primed with the latest readings (the pose stays known): the old
         filters' heights where they have one (a raw reading is 1.5 mm noisy), the IMU angles."""
         old = self.observer
-        self.observer = make_observer(self.observer_name, self.robot)
+        self.observer = make_observer(self.observer_name, self.robot, self.config.tare_s)
+        if old is not None and old.geo.n_modules == self.robot.n_modules:
+            self.observer.adopt_tare(old)  # the same IMUs: not calibrated again on a bent robot
         self._epoch += 1
         s = self.sensors
         M = self.robot.n_modules
