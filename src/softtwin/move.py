@@ -209,6 +209,7 @@ class SimSession:
                  sim_args: dict | None = None, preroll_s: float = PREROLL_S, device_args: dict | None = None,
                  tare_s: float = TARE_S):
         from .observers import make_observer
+        from .server.sim import default_sim_baud, default_sim_tx_buffer
         from .twin.clock import VirtualClock
         from .twin.device import VirtualDevice
         from .twin.robot import SimulatedRobot
@@ -217,8 +218,12 @@ class SimSession:
         self.clock = VirtualClock()
         sim = SimulatedRobot(robot, seed, t0_s=self.clock.now(), **(sim_args or {}))
         self.feed = SensorFeed(robot, make_observer("cc", robot, min(tare_s, preroll_s)))
+        device_args = dict(device_args or {})
+        # the line speed and transmit buffer that fit the robot's 50 Hz telemetry, as `serve --sim`
+        fw = {"baud": default_sim_baud(robot), "tx_buffer_bytes": default_sim_tx_buffer(robot),
+              **device_args.pop("firmware_args", {})}
         self.device = VirtualDevice(robot, seed, self.clock, sim=sim, on_telemetry=self.feed.on_sample,
-                                    **(device_args or {}))
+                                    firmware_args=fw, **device_args)
         if not self.device.open():
             raise RuntimeError(f"virtual device: no handshake ({self.device.last_error})")
         cls = {"model": ClosedLoop, "pid": PIDLoop}[controller]

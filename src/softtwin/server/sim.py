@@ -25,7 +25,7 @@ from pathlib import Path
 
 from ..robot import Robot
 
-__all__ = ["SimTwin", "default_sim_baud"]
+__all__ = ["SimTwin", "default_sim_baud", "default_sim_tx_buffer"]
 
 log = logging.getLogger("softtwin.sim")
 
@@ -34,6 +34,14 @@ def default_sim_baud(robot: Robot) -> int:
     """115200 (the robot's) while one 50 Hz telemetry cycle fits in it, else 1 Mbaud."""
     cycle_bytes = 40 + 6 * robot.n_actuators + 46 * robot.n_modules  # STA + one IMU per module
     return 115200 if cycle_bytes * 50 * 10 < 0.9 * 115200 else 1_000_000
+
+
+def default_sim_tx_buffer(robot: Robot) -> int:
+    """The emulated UART's transmit buffer [bytes]: the firmware's 512, or what one telemetry
+    cycle needs when that is more (9 modules: STA + 9 IMU + 9 TOF, ~900 bytes; with 512 the
+    firmware drops the last modules' IMU frames every cycle)."""
+    cycle = 64 + 12 * robot.n_actuators + 2 * 48 * robot.n_modules
+    return max(512, 256 * -(-(cycle + 56) // 256))
 
 
 class SimTwin:
@@ -47,9 +55,7 @@ class SimTwin:
     baud : int or None
         Emulated line speed [bit/s] (None: unlimited; default :func:`default_sim_baud`).
     tx_buffer_bytes : int, optional
-        The emulated UART's transmit buffer. Default: the firmware's 512 bytes, or what one
-        telemetry cycle needs when that is more (9 modules: STA + 9 IMU + 9 TOF, ~900 bytes;
-        with 512 the firmware drops the last modules' IMU frames every cycle).
+        The emulated UART's transmit buffer (default :func:`default_sim_tx_buffer`).
     """
 
     def __init__(self, robot: Robot, seed: int = 0, baud: int | None = -1,
@@ -61,8 +67,7 @@ class SimTwin:
         if baud == -1:
             baud = default_sim_baud(robot)
         if tx_buffer_bytes is None:
-            cycle = 64 + 12 * robot.n_actuators + 2 * 48 * robot.n_modules
-            tx_buffer_bytes = max(512, 256 * -(-(cycle + 56) // 256))
+            tx_buffer_bytes = default_sim_tx_buffer(robot)
         self._dir = tempfile.mkdtemp(prefix="softtwin-sim-")
         self.port = str(Path(self._dir) / "ttySIM")
         self.twin = PtyTwin(robot, seed, link_path=self.port,
