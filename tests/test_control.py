@@ -447,3 +447,24 @@ def test_a_target_only_reachable_at_a_limit_is_still_solved_there(robot):
     ik = s.loop._solve(target, 1, s.loop.estimated_lengths)
     assert ik.residual <= 0.1 * (s.loop.tolerance_m - s.loop.margin_m)
     assert ik.lengths[0] > s.loop.hi_cmd[0] - 1.5 * MM
+
+
+def test_four_actuator_modules_get_no_room_along_the_mode_no_sensor_sees():
+    """On a square of 4 actuators, l0 + l2 - l1 - l3 changes neither height nor bend: room found
+    along it was commanded, never observed, and inflated again every cycle (an actuator 3.9 mm
+    past length_max on this sequence while the room applied to every module)."""
+    from pathlib import Path
+
+    from softtwin.robot import load_robot
+
+    robot = load_robot(Path(__file__).resolve().parents[1] / "robots" / "square-4.toml")
+    geo = kin.Geometry.of(robot)
+    lo, hi = geo.flat_limits()
+    rng = np.random.default_rng(1001)  # the closed-loop benchmark's seed 1
+    s = SimSession(robot, seed=1)
+    peak = -np.inf
+    for _ in range(4):
+        r = s.move(kin.fk_lengths(geo, rng.uniform(lo, hi)).p_tip, settle_after_s=3.0)
+        peak = max(peak, r.max_length_m - float(hi.max()))
+    assert peak < 0.1 * MM, f"{peak * 1e3:.2f} mm past length_max"
+    assert not [e for e in s.sim.limit_log if e.kind == "over_max"]

@@ -675,6 +675,10 @@ class ClosedLoop:
         self.geo_ik = replace(self.geo, length_min=self.geo.length_min + margin, length_max=self.geo.length_max - margin)
         self.lo_cmd, self.hi_cmd = self.geo_ik.flat_limits()
         self.module_of = np.repeat(np.arange(self.geo.n_modules), self.geo.counts)  # 0-based
+        # room inside the limits only for modules of 3 actuators: with more, lengths have a mode
+        # no sensor sees (4 on a square: l0 + l2 - l1 - l3 leaves height and bend alone); a room
+        # found along it is commanded, not observed, and the loop inflates it again and again
+        self._room_ok = np.repeat(np.asarray(self.geo.counts) == 3, self.geo.counts)
         self.index_in_module = np.concatenate([np.arange(n) for n in self.geo.counts])
         # learned per actuator, kept across moves: response gain of fills [0] and vents [1]
         self.gain = np.ones((2, N))
@@ -1053,7 +1057,7 @@ class ClosedLoop:
         rooms = sorted({max(r, self.limit_room_m) for r in rooms} | {self.limit_room_m}, reverse=True)
         stages = [(r, m) for r in rooms for m in (self.floor_margin_m, 0.3e-3)] + [(0.0, self.floor_margin_m), (0.0, 0.3e-3)]
         for room, margin in stages:
-            edge = np.where(np.arange(self.geo.n_actuators) < self.n_free, room, 0.0)
+            edge = np.where(self._room_ok & (np.arange(self.geo.n_actuators) < self.n_free), room, 0.0)
             lo_b, hi_b = self.lo_cmd + edge, self.hi_cmd - edge
             lo = np.maximum(lo_b, np.minimum(floor + margin, start))
             if np.any(lo > hi_b):
