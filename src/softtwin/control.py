@@ -1052,12 +1052,13 @@ class ClosedLoop:
         accept_room = 0.3 * (self.tolerance_m - self.margin_m)
         floor = self.model.vent_floor()
         best = None
-        # from the room grown so far down to the base room, in 0.5 mm steps
-        rooms = [self._room_m - k * 0.5e-3 for k in range(int((self._room_m - self.limit_room_m) / 0.5e-3 + 1e-6) + 1)]
-        rooms = sorted({max(r, self.limit_room_m) for r in rooms} | {self.limit_room_m}, reverse=True)
-        stages = [(r, m) for r in rooms for m in (self.floor_margin_m, 0.3e-3)] + [(0.0, self.floor_margin_m), (0.0, 0.3e-3)]
+        # rooms from the one grown so far down to the base room in 0.5 mm steps, then none
+        roomy = self._room_ok & (np.arange(self.geo.n_actuators) < self.n_free)
+        n = int(round((self._room_m - self.limit_room_m) / 0.5e-3))
+        rooms = [self.limit_room_m + k * 0.5e-3 for k in range(n, -1, -1)] if self.limit_room_m > 0 and roomy.any() else []
+        stages = [(r, m) for r in rooms + [0.0] for m in (self.floor_margin_m, 0.3e-3)]
         for room, margin in stages:
-            edge = np.where(self._room_ok & (np.arange(self.geo.n_actuators) < self.n_free), room, 0.0)
+            edge = np.where(roomy, room, 0.0)
             lo_b, hi_b = self.lo_cmd + edge, self.hi_cmd - edge
             lo = np.maximum(lo_b, np.minimum(floor + margin, start))
             if np.any(lo > hi_b):
