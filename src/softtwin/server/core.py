@@ -318,6 +318,10 @@ class RobotService:
         self.geo = kin.Geometry.of(robot)
         self.observer_name = self.config.observer
         self.observer = make_observer(self.observer_name, robot, self.config.tare_s)
+        self._taring = self.observer.taring
+        if self._taring:
+            log.info("IMU calibration: keep the robot vented and straight for the first %.1f s of telemetry",
+                     self.config.tare_s)
         self._workspace = self._compute_workspace()
         # link
         self.link = None
@@ -713,6 +717,10 @@ class RobotService:
         imu_fresh = 0.5  # 25 telemetry periods at 50 Hz
         tof_ok, imu_ok = s.ok_now()
         taring = self.observer.taring
+        if taring != self._taring:
+            self._taring = taring
+            if not taring:
+                log.info("IMU calibration pose taken (the first %.1f s of telemetry at rest)", self.config.tare_s)
         ok = (self.link_state == READY and est is not None and est.valid and not taring
               and all(tof_ok) and all(imu_ok)
               and all(now - t < tof_fresh for t in s.tof_t) and all(now - t < imu_fresh for t in s.imu_t)
