@@ -468,3 +468,61 @@ def test_four_actuator_modules_get_no_room_along_the_mode_no_sensor_sees():
         peak = max(peak, r.max_length_m - float(hi.max()))
     assert peak < 0.1 * MM, f"{peak * 1e3:.2f} mm past length_max"
     assert not [e for e in s.sim.limit_log if e.kind == "over_max"]
+
+
+def test_a_learned_gain_below_one_buys_no_longer_fill_next_to_the_limit(robot):
+    """A gain learned from a few noisy windows can be 25 % low; the safety bound takes it as 1,
+    so a fill toward length_max is no longer than with the model's own gain (the aim may use it)."""
+    geo = kin.Geometry.of(robot)
+    lo, hi = geo.flat_limits()
+    start = np.full(robot.n_actuators, 0.052)
+    goal = start.copy()
+    goal[0] = hi[0]
+    target = kin.fk_lengths(geo, goal).platform(0)
+    fills = {}
+    for gain in (1.0, 0.8):
+        dev = _Recorder()
+        loop = ClosedLoop(robot, dev)
+        loop.gain[0, 0], loop.gain_known[0, 0] = gain, True
+        assert loop.start(target, 1, 0.0, _still_estimate(robot, start)).ok
+        t = 0.0
+        while t < 1.0 and not dev.calls:
+            t += 0.01
+            loop.update(t, _still_estimate(robot, start, t))
+        (inf,) = [c for c in dev.calls if c[:3] == ("INF", 1, 0)]
+        fills[gain] = inf[3]
+        assert loop._capped[0]  # held by the bound, not by the aim
+    assert fills[0.8] <= fills[1.0] + 1e-3
+
+
+def test_a_measured_weaker_actuator_is_not_held_back_by_the_model_running_ahead(robot):
+    """The sensors show module 1's actuators 3.5 mm shorter than the model (weaker actuators than
+    the table). Taken literally, the commands-alone bound stops the fill where the model reaches
+    length_max; scaled by the measured fill gain (0.85) the model may go past it, by what the
+    gain says the actuator lags, while the estimate stays inside."""
+    geo = kin.Geometry.of(robot)
+    hi = geo.flat_limits()[1][0]
+    start = np.full(robot.n_actuators, 0.052)
+    start[:3] = 0.058  # module 1 on the model
+    seen = start.copy()
+    seen[:3] -= 3.5 * MM  # on the sensors: 54.5 mm
+    goal = seen.copy()
+    goal[:3] += 3 * MM  # 57.5 mm: 2.5 mm inside the limit, 1.5 mm past it on the model
+    target = kin.fk_lengths(geo, goal).platform(0)
+    peaks = {}
+    for gain in (None, 0.85):
+        dev = _Recorder()
+        loop = ClosedLoop(robot, dev, obs_sigma_m=0.3 * MM)  # a sure estimate: the model's bound decides
+        if gain is not None:
+            loop.gain[0, 0], loop.gain_known[0, 0] = gain, True
+        assert loop.start(target, 1, 0.0, _still_estimate(robot, start)).ok
+        t = 0.0
+        while t < 1.5 and not dev.calls:
+            t += 0.01
+            loop.update(t, _still_estimate(robot, seen, t))
+        (inf,) = [c for c in dev.calls if c[:3] == ("INF", 1, 0)]
+        loop.model.advance_to(t + inf[3] + 0.1)  # the end of the fill: its highest length
+        peaks[gain] = (float(loop.model.lengths()[0]), float(loop.model.lengths()[0] + loop.bias[0]))
+    assert peaks[None][0] <= hi + 1e-6  # the model alone at the limit
+    model_peak, estimate_peak = peaks[0.85]
+    assert model_peak > hi + 0.5 * MM and estimate_peak <= hi
