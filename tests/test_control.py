@@ -365,6 +365,21 @@ def test_an_opening_longer_than_the_firmware_pulse_is_chained(robot):
     assert loop.status().mode == "moving"
 
 
+def _first_fill(loop, robot, target, start, seen=None, until_s=1.5):
+    """Start a move of platform 1 from ``start`` (the model's lengths) and update with ``seen``
+    (the sensors', default ``start``) until the first command: (time [s], duration of the fill
+    of actuator 1.0 [s])."""
+    seen = start if seen is None else seen
+    dev = loop.device
+    assert loop.start(target, 1, 0.0, _still_estimate(robot, start)).ok
+    t = 0.0
+    while t < until_s and not dev.calls:  # a window first, then the fill
+        t += 0.01
+        loop.update(t, _still_estimate(robot, seen, t))
+    (inf,) = [c for c in dev.calls if c[:3] == ("INF", 1, 0)]
+    return t, inf[3]
+
+
 def test_a_fill_toward_length_max_is_shorter_the_more_sigmas_the_limit_keeps(robot):
     """Module 1's actuator 0 asked for length_max: the first fill is capped by the estimate's
     uncertainty (``limit_sigmas`` standard deviations of it): the more sigmas, the shorter the
@@ -377,15 +392,8 @@ def test_a_fill_toward_length_max_is_shorter_the_more_sigmas_the_limit_keeps(rob
     target = kin.fk_lengths(geo, goal).platform(0)
     fills, peaks = {}, {}
     for k in (0.0, 2.0, 3.0):
-        dev = _Recorder()
-        loop = ClosedLoop(robot, dev, limit_sigmas=k)
-        assert loop.start(target, 1, 0.0, _still_estimate(robot, start)).ok
-        t = 0.0
-        while t < 1.0 and not dev.calls:  # a window first, then the fill
-            t += 0.01
-            loop.update(t, _still_estimate(robot, start, t))
-        (inf,) = [c for c in dev.calls if c[:3] == ("INF", 1, 0)]
-        fills[k] = inf[3]
+        loop = ClosedLoop(robot, _Recorder(), limit_sigmas=k)
+        t, fills[k] = _first_fill(loop, robot, target, start, until_s=1.0)
         loop.model.advance_to(t + 5.0)  # the fill settled, creep included: its highest length
         peaks[k] = float(loop.model.lengths()[0] + loop.bias[0])
     assert fills[0.0] > fills[2.0] > fills[3.0] > 0
@@ -481,16 +489,9 @@ def test_a_learned_gain_below_one_buys_no_longer_fill_next_to_the_limit(robot):
     target = kin.fk_lengths(geo, goal).platform(0)
     fills = {}
     for gain in (1.0, 0.8):
-        dev = _Recorder()
-        loop = ClosedLoop(robot, dev)
+        loop = ClosedLoop(robot, _Recorder())
         loop.gain[0, 0], loop.gain_known[0, 0] = gain, True
-        assert loop.start(target, 1, 0.0, _still_estimate(robot, start)).ok
-        t = 0.0
-        while t < 1.0 and not dev.calls:
-            t += 0.01
-            loop.update(t, _still_estimate(robot, start, t))
-        (inf,) = [c for c in dev.calls if c[:3] == ("INF", 1, 0)]
-        fills[gain] = inf[3]
+        _, fills[gain] = _first_fill(loop, robot, target, start, until_s=1.0)
         assert loop._capped[0]  # held by the bound, not by the aim
     assert fills[0.8] <= fills[1.0] + 1e-3
 
@@ -511,17 +512,11 @@ def test_a_measured_weaker_actuator_is_not_held_back_by_the_model_running_ahead(
     target = kin.fk_lengths(geo, goal).platform(0)
     peaks = {}
     for gain in (None, 0.85):
-        dev = _Recorder()
-        loop = ClosedLoop(robot, dev, obs_sigma_m=0.3 * MM)  # a sure estimate: the model's bound decides
+        loop = ClosedLoop(robot, _Recorder(), obs_sigma_m=0.3 * MM)  # a sure estimate: the model's bound decides
         if gain is not None:
             loop.gain[0, 0], loop.gain_known[0, 0] = gain, True
-        assert loop.start(target, 1, 0.0, _still_estimate(robot, start)).ok
-        t = 0.0
-        while t < 1.5 and not dev.calls:
-            t += 0.01
-            loop.update(t, _still_estimate(robot, seen, t))
-        (inf,) = [c for c in dev.calls if c[:3] == ("INF", 1, 0)]
-        loop.model.advance_to(t + inf[3] + 0.1)  # the end of the fill: its highest length
+        t, fill = _first_fill(loop, robot, target, start, seen)
+        loop.model.advance_to(t + fill + 0.1)  # the end of the fill: its highest length
         peaks[gain] = (float(loop.model.lengths()[0]), float(loop.model.lengths()[0] + loop.bias[0]))
     assert peaks[None][0] <= hi + 1e-6  # the model alone at the limit
     model_peak, estimate_peak = peaks[0.85]
