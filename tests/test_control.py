@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from softtwin import kinematics as kin
-from softtwin.control import ActuatorModel, ClosedLoop, FillBudget, MoveStatus, PIDLoop, solve_target
+from softtwin.control import (ActuatorModel, ClosedLoop, FillBudget, MoveStatus, PIDLoop, observation_covariance,
+                              solve_target)
 from softtwin.move import SimSession
 from softtwin.twin.plant import ActuatorParams, Plant, Valve
 
@@ -521,3 +522,131 @@ def test_a_measured_weaker_actuator_is_not_held_back_by_the_model_running_ahead(
     assert peaks[None][0] <= hi + 1e-6  # the model alone at the limit
     model_peak, estimate_peak = peaks[0.85]
     assert model_peak > hi + 0.5 * MM and estimate_peak <= hi
+
+
+# --------------------------------------------------------------------------- the mismatch filter
+
+
+def _square4():
+    from pathlib import Path
+
+    from softtwin.robot import load_robot
+
+    return load_robot(Path(__file__).resolve().parents[1] / "robots" / "square-4.toml")
+
+
+def test_the_observation_covariance_shares_the_tof_error_and_sees_the_bend_sharply(robot):
+    """A module's observed lengths share its TOF's error (fully correlated), how they differ
+    is the bend the IMUs measure (diff_sigma); on a square of 4 the mode no sensor sees gets
+    sigma as if observed. Modules are independent."""
+    sigma, diff = 1.0 * MM, 0.1 * MM
+    for rob in (robot, _square4()):
+        geo = kin.Geometry.of(rob)
+        R = observation_covariance(geo, sigma, diff)
+        assert R.shape == (geo.n_actuators,) * 2 and np.allclose(R, R.T)
+        for m in range(geo.n_modules):
+            a, b = geo.offsets[m], geo.offsets[m + 1]
+            n = b - a
+            block = R[a:b, a:b]
+            one = np.ones(n) / math.sqrt(n)
+            assert one @ block @ one == pytest.approx(n * sigma ** 2)  # the common mode: sigma on each
+            bend = np.asarray(geo.cos_a[m]) / np.linalg.norm(geo.cos_a[m])
+            assert bend @ block @ bend == pytest.approx(diff ** 2)
+            assert np.all(np.linalg.eigvalsh(block) > 0)
+            other = R[a:b].copy()
+            other[:, a:b] = 0.0
+            assert not other.any()  # nothing shared with other modules
+        if geo.counts[0] == 4:
+            unseen = np.array([1.0, -1.0, 1.0, -1.0]) / 2  # l0 + l2 - l1 - l3
+            assert unseen @ R[:4, :4] @ unseen == pytest.approx(sigma ** 2)
+
+
+def _loop_with_prior(robot, P, b=None):
+    loop = ClosedLoop(robot, _Recorder(), drift_sigma_m=0.0)
+    loop.bias = np.zeros(robot.n_actuators) if b is None else np.asarray(b, float).copy()
+    loop.bias_cov = np.asarray(P, float).copy()
+    loop._bias_unknown[:] = False
+    loop.bias_t = 0.0
+    return loop
+
+
+def _prior_after_pulses(robot, loop_R):
+    """A window's anchor (1.5 x the observation's covariance) plus 5 mm pulses of unknown gain
+    (sigma_g 0.2) on module 1's actuators: independent errors."""
+    P = 1.5 ** 2 * loop_R
+    P[np.diag_indices(3)] += (0.2 * 5 * MM) ** 2
+    return P
+
+
+def test_the_mismatch_filter_online_equals_the_batch_solution(robot):
+    """Two windows fused one after the other (Kalman, Joseph form) = the information-form
+    batch solution of the same prior and windows."""
+    R = observation_covariance(kin.Geometry.of(robot), 1.0 * MM, 0.1 * MM)
+    P0 = _prior_after_pulses(robot, R)
+    b0 = np.array([0.3, -0.2, 0.1, 0.0, 0.2, -0.1]) * MM
+    r1 = np.array([1.2, -0.4, 0.5, 0.3, 0.1, 0.2]) * MM
+    r2 = np.array([0.9, -0.6, 0.6, 0.5, 0.0, 0.1]) * MM
+    loop = _loop_with_prior(robot, P0, b0)
+    assert loop._fuse(r1, 0.4, 1.0) and loop._fuse(r2, 0.8, 2.0)
+    R1, R2 = R, R * 0.5  # a window twice as long: half the noise
+    info = np.linalg.inv(P0) + np.linalg.inv(R1) + np.linalg.inv(R2)
+    P = np.linalg.inv(info)
+    b = P @ (np.linalg.solve(P0, b0) + np.linalg.solve(R1, r1) + np.linalg.solve(R2, r2))
+    assert np.allclose(loop.bias, b, atol=1e-9)
+    assert np.allclose(loop.bias_cov, P, rtol=1e-6, atol=1e-15)
+    assert np.allclose(loop.bias_var, np.diag(P))
+
+
+def test_one_window_corrects_a_modules_bend_almost_fully_and_its_height_in_part(robot):
+    """After pulses of unknown gain, a window says module 1 is bent 1 mm more than the model
+    and 0.6 mm taller. The bend (the IMUs) is taken almost whole; the height (one TOF window)
+    only in part. A filter per actuator took both in the same part, leaving the bend, which
+    the module above multiplies at the tip, half wrong."""
+    R = observation_covariance(kin.Geometry.of(robot), 1.0 * MM, 0.1 * MM)
+    loop = _loop_with_prior(robot, _prior_after_pulses(robot, R))
+    bend = np.array([1.0, -0.5, -0.5]) * MM
+    r = np.zeros(robot.n_actuators)
+    r[:3] = bend + 0.6 * MM
+    assert loop._fuse(r, 0.4, 1.0)
+    b = loop.bias[:3]
+    assert np.allclose(b - b.mean(), bend, atol=0.02 * MM)
+    assert 0.1 * MM < b.mean() < 0.5 * MM
+    assert np.allclose(loop.bias[3:], 0.0, atol=1e-12)  # module 2 saw nothing new
+
+
+@pytest.mark.parametrize("state", ["after pulses", "after a window"])
+def test_the_position_sigma_is_the_spread_of_the_positions_the_covariance_implies(robot, state):
+    """sigma = sqrt(trace(J^T P J)) against the RMS distance of the tip over 20 000 mismatches
+    drawn from P (the old formula took a module's actuators as fully correlated: wrong for the
+    independent errors of pulses)."""
+    geo = kin.Geometry.of(robot)
+    R = observation_covariance(geo, 1.0 * MM, 0.1 * MM)
+    loop = _loop_with_prior(robot, _prior_after_pulses(robot, R))
+    if state == "after a window":
+        loop._fuse(np.zeros(robot.n_actuators), 0.4, 1.0)
+    lengths = np.array([55.0, 50.0, 52.0, 51.0, 53.0, 50.0]) * MM
+    rng = np.random.default_rng(7)
+    draws = rng.multivariate_normal(np.zeros(robot.n_actuators), loop.bias_cov, size=20000)
+    p0 = kin.fk_lengths(geo, lengths).p_tip
+    tips = kin.fk_lengths(geo, lengths[None, :] + draws).p_tip
+    rms = math.sqrt(float(np.mean(np.sum((tips - p0) ** 2, axis=1))))
+    assert loop._position_sigma(lengths) == pytest.approx(rms, rel=0.03)
+
+
+def test_a_target_next_to_the_limits_is_reached_by_pinning_the_actuators_the_bound_holds(robot):
+    """The tip at the edge of the workspace (benchmark seed 73's hardest move): the safety bound
+    holds three actuators about 1.5 mm below length_max and the error stays at 1.7 mm. Pinned
+    there, the others make up for them and the move ends within the acceptance; without the
+    pins it ends "held back"."""
+    target = np.array([-18.06, 10.69, 115.05]) * MM
+    ends = {}
+    for pin in (True, False):
+        s = SimSession(robot, seed=1, loop_args={"pin_held": pin})
+        r = s.move(target)
+        ends[pin] = (r, s.loop._pinned)
+        assert r.reached and r.max_length_m <= s.loop.hi.max()
+    (pinned, was_pinned), (held, _) = ends[True], ends[False]
+    accept = 1.5 * MM
+    assert was_pinned and pinned.observed_error_m <= accept and pinned.status.reason == ""
+    assert held.observed_error_m > accept and "held back" in held.status.reason
+    assert pinned.true_error_m < held.true_error_m

@@ -20,9 +20,11 @@ One *cycle* (docs/control.md has the equations and the figures):
    than the firmware's ``pulse_max`` are chained.
 3. **Settle**: wait ``lag_s`` after the valves close (the TOF filter catches up in 2-3 samples
    at 7 Hz), average the residual r = l_obs - L_model over ``window_s``.
-4. **Feedback**: a scalar Kalman filter per actuator on the model mismatch b (an integral-like
+4. **Feedback**: a Kalman filter on the model mismatch b of every actuator (an integral-like
    correction of everything the feed-forward gets wrong: rest length, stroke, creep), with the
-   response gain g of each actuator learned from the innovations (secant update);
+   observation's noise as the sensors make it: common to a module's actuators (its TOF), all
+   but none in how they differ (its bend, from the IMUs); the response gain g of each actuator
+   learned from the innovations (secant update);
    l_hat = L_model + b. Reached when |FK(l_hat) - target| <= ``tolerance_m - margin_m`` and the
    estimate is sure enough (error + ``confidence`` sigma <= tolerance, else one more window);
    otherwise the next cycle, until the time-out or the iteration cap.
@@ -73,6 +75,7 @@ __all__ = [
     "ClosedLoop",
     "PIDLoop",
     "solve_target",
+    "observation_covariance",
 ]
 
 #: Modes of a move (:attr:`MoveStatus.mode`).
@@ -435,6 +438,40 @@ def boxed(geo: kin.Geometry, lo_m, hi_m) -> kin.Geometry:
     return _Box(**base, lo_flat=np.asarray(lo_m, float), hi_flat=np.asarray(hi_m, float))
 
 
+def observation_covariance(geo: kin.Geometry, sigma_m: float, diff_sigma_m: float) -> np.ndarray:
+    """Covariance of one window's observed actuator lengths, (N, N) [m^2], block-diagonal by module.
+
+    The observer turns a module's TOF height and IMU angles into constant-curvature lengths
+    l_j = s - r (a cos phi_j + b sin phi_j): their errors share the height's (``sigma_m`` on
+    every actuator, fully correlated), while how they differ is the bend, which the IMUs
+    measure all but exactly (``diff_sigma_m``). A module of more than 3 actuators has length
+    modes outside span{1, cos phi, sin phi} that no sensor sees; they get ``sigma_m``, as if
+    observed (the commands alone bound them, :meth:`ClosedLoop._durations`)::
+
+        R_m = sigma^2 1 1^T + diff_sigma^2 (Pi - 1 1^T / n) + sigma^2 (I - Pi)
+
+    Pi: the projection onto span{1, cos phi, sin phi} of the module's n actuators.
+
+    Parameters
+    ----------
+    geo : Geometry
+    sigma_m, diff_sigma_m : float [m]
+    """
+    N = geo.n_actuators
+    R = np.zeros((N, N))
+    for m in range(geo.n_modules):
+        a, b = geo.offsets[m], geo.offsets[m + 1]
+        n = b - a
+        B = np.column_stack([np.ones(n), geo.cos_a[m], geo.sin_a[m]])
+        U, sv, _ = np.linalg.svd(B, full_matrices=False)
+        U = U[:, sv > 1e-9 * sv[0]]
+        Pi = U @ U.T  # projection onto what the sensors see
+        one = np.full((n, n), 1.0 / n)  # projection onto the common mode
+        R[a:b, a:b] = (sigma_m ** 2 * n * one + diff_sigma_m ** 2 * (Pi - one)
+                       + sigma_m ** 2 * (np.eye(n) - Pi))
+    return R
+
+
 def solve_target(geo: kin.Geometry, target_m, platform: int | None, initial_m, tries: int = 6) -> kin.IKResult:
     """IK of ``target_m`` for upper platform ``platform`` (1..M, None = tip), nearest solution first.
 
@@ -505,8 +542,14 @@ class ClosedLoop:
         when the loop looks again (``lag_s + window_s``) plus about half the creep time
         constant, so the creep still to come after "reached" is small; ``inf``: settled.
     obs_sigma_m : float [m]
-        Standard deviation of one window's mean residual (TOF noise through the filter: about
-        1 mm on PETER for a 0.4 s window; scaled by sqrt(0.4 s / window)).
+        Standard deviation of one window's mean residual, common to a module's actuators (TOF
+        noise through the filter: about 1 mm on PETER for a 0.4 s window; scaled by
+        sqrt(0.4 s / window)). Also the noise of a length mode no sensor sees (a module of more
+        than 3 actuators), as if observed.
+    obs_diff_sigma_m : float [m]
+        The same for how a module's observed lengths differ from their mean (its bend: the
+        IMUs' angles through the actuators' radius; 0.01 mm on the twin, 0.1 mm allows for real
+        actuators off their nominal radius).
     gain_sigma : float
         Relative uncertainty of a pulse's effect once the actuator's response gain has been
         measured (process noise of the mismatch filter).
@@ -550,8 +593,8 @@ class ClosedLoop:
     frozen_bend_m : float [m]
         An IMU whose reading stays bit for bit the same while the commanded pulses bend its
         module or one below it by this much (an actuator's length against its module's mean:
-        1.5 mm on a 20 mm radius is about 4 degrees, far above the sensor's resolution) is
-        frozen: the move stops.
+        1 mm on PETER's 30 mm radius is 1.9 degrees, 30 steps of the IMU's 1/16 degree, still
+        20 if the actuators give only 0.7 of it) is frozen: the move stops.
     limit_sigmas : float
         Every pulse's extremum stays this many standard deviations of the estimate inside the
         length limits (:meth:`_durations`; two of the pulse's effect). The estimate's error is
@@ -564,6 +607,11 @@ class ClosedLoop:
         variance through the kinematics); otherwise the loop observes one more window, at most
         ``max_extra_windows`` times.
     max_extra_windows : int
+    pin_held : bool
+        When three cycles in a row gained little while the safety bound held pulses back (a
+        target next to a limit), pin the actuators it held where they are and solve again with
+        the others (with redundancy they often make up for them); False: end there, within
+        the tolerance or not converging.
     hold : bool
         After "reached", keep watching (with :meth:`update`) and correct when the error grows
         past the tolerance again (creep, load); the status stays "reached" while it holds.
@@ -591,6 +639,7 @@ class ClosedLoop:
         window_s: float = 0.4,
         aim_horizon_s: float = 1.5,
         obs_sigma_m: float = 1.0e-3,
+        obs_diff_sigma_m: float = 0.1e-3,
         gain_sigma: float = 0.08,
         gain_sigma_unknown: float = 0.2,
         limit_gain_sigma: float = 0.12,
@@ -605,10 +654,11 @@ class ClosedLoop:
         bias_allow_m: float = 0.0,
         implausible_m: float = 8e-3,
         jump_max_m: float = 4e-3,
-        frozen_bend_m: float = 1.5e-3,
+        frozen_bend_m: float = 1.0e-3,
         limit_sigmas: float = 3.0,
         confidence: float = 3.0,
         max_extra_windows: int = 6,
+        pin_held: bool = True,
         hold: bool = False,
         clock=None,
     ):
@@ -647,6 +697,9 @@ class ClosedLoop:
         self.window_s = float(window_s)
         self.aim_horizon_s = float(aim_horizon_s)
         self.obs_sigma_m = float(obs_sigma_m)
+        self.obs_diff_sigma_m = float(obs_diff_sigma_m)
+        if not (self.obs_sigma_m > 0 and self.obs_diff_sigma_m > 0):
+            raise ValueError(f"obs_sigma_m and obs_diff_sigma_m must be > 0, got {obs_sigma_m}, {obs_diff_sigma_m}")
         self.gain_sigma = float(gain_sigma)
         self.gain_sigma_unknown = float(gain_sigma_unknown)
         self.limit_gain_sigma = float(limit_gain_sigma)
@@ -664,6 +717,7 @@ class ClosedLoop:
         self.bias_allow_m = float(bias_allow_m)
         self.confidence = float(confidence)
         self.max_extra_windows = int(max_extra_windows)
+        self.pin_held = bool(pin_held)
         self.hold = bool(hold)
         self.lo, self.hi = self.geo.flat_limits()
         # the longest an actuator can physically be (it bursts beyond): an edit may lower
@@ -683,10 +737,13 @@ class ClosedLoop:
         # learned per actuator, kept across moves: response gain of fills [0] and vents [1]
         self.gain = np.ones((2, N))
         self.gain_known = np.zeros((2, N), bool)
-        # mismatch filter: b = l - L_model (mean), its variance P, when last observed
+        # mismatch filter: b = l - L_model (mean), its covariance P (block-diagonal by module;
+        # an actuator never observed is unknown), when last observed
         self.bias = np.zeros(N)
-        self.bias_var = np.full(N, np.inf)
+        self.bias_cov = np.zeros((N, N))
+        self._bias_unknown = np.ones(N, bool)
         self.bias_t = -math.inf
+        self._obs_R = observation_covariance(self.geo, self.obs_sigma_m, self.obs_diff_sigma_m)
         self._pending_change = np.zeros(N)  # model change commanded since the last observation
         self._pending_valve = np.zeros(N, int)
         self._idle_reset()
@@ -828,6 +885,16 @@ class ClosedLoop:
                           self.suspect)
 
     @property
+    def _pinned(self) -> bool:
+        """Some actuator is pinned where the safety bound held it back (this move)."""
+        return bool(np.isfinite(self._pin_lo).any() or np.isfinite(self._pin_hi).any())
+
+    @property
+    def bias_var(self) -> np.ndarray:
+        """Variance of each actuator's mismatch, diag(P), (N,) [m^2]; inf if never observed."""
+        return np.where(self._bias_unknown, np.inf, np.diag(self.bias_cov))
+
+    @property
     def estimated_lengths(self) -> np.ndarray:
         """The loop's corrected actuator lengths now, l_hat = L_model + b, (N,) [m]."""
         return self.model.lengths() + self.bias
@@ -854,6 +921,11 @@ class ClosedLoop:
         self._room_m = self.limit_room_m  # IK room inside the limits (grows when pulses are held back)
         self._extra_windows = 0  # windows looked again before declaring reached
         self._held_windows = 0  # windows waited while the safety bound held every pulse back
+        N = self.geo.n_actuators
+        # where the IK may put each actuator this move: pinned where the bound held it back
+        self._pin_lo, self._pin_hi = np.full(N, -np.inf), np.full(N, np.inf)
+        self._capped = np.zeros(N, bool)
+        self._capped_valve = np.zeros(N, int)
 
     def _idle_reset(self) -> None:
         self._idle_acc = np.zeros(self.geo.n_actuators)
@@ -955,9 +1027,15 @@ class ClosedLoop:
         lengths = np.where(l_obs < self.model.rest + self.rest_band_m, self.model.rest, l_obs)
         self.model.reset(now_s, lengths, mask)
         r = l_obs - self.model.lengths()
-        one = 1.5 * self.obs_sigma_m  # one instantaneous estimate is noisier than a window mean
+        # one instantaneous estimate is noisier than a window mean (1.5 x), with the same
+        # structure (a module's TOF error is common to its actuators); plus the residual itself
         self.bias = np.where(mask, r, self.bias)
-        self.bias_var = np.where(mask, one * one + r * r, self.bias_var)
+        P = self.bias_cov
+        P[mask, :] = 0.0
+        P[:, mask] = 0.0
+        sub = np.ix_(mask, mask)
+        P[sub] = 1.5 ** 2 * self._obs_R[sub] + np.diag(r[mask] ** 2)
+        self._bias_unknown &= ~mask
         self.bias_t = -math.inf
         self._idle_reset()
 
@@ -982,12 +1060,18 @@ class ClosedLoop:
         self._acc_last = math.nan
 
     def _fuse(self, residual: np.ndarray, duration_s: float, now_s: float) -> bool:
-        """Fuse one window's mean residual into the mismatch filter (scalar Kalman per actuator).
+        """Fuse one window's mean residual into the mismatch filter.
 
-        b is predicted at each pulse (b += (g - 1) dL_model, P += (gain_sigma dL_model)^2) and
-        drifts (P += drift^2 dt); a window of mean r with R = obs_sigma^2 (0.4 s / duration)
-        updates it: K = P / (P + R), b += K (r - b), P = (1 - K) P. Also learns the response
-        gain from the innovation, and stops the move on a sensor fault. Returns False then.
+        b is predicted at each pulse (b_j += (g_j - 1) dL_j, P_jj += (gain_sigma dL_j)^2) and
+        drifts (P += drift^2 dt I); a window of mean r with covariance R (0.4 s / duration)
+        (:func:`observation_covariance`) updates it: K = P (P + R)^-1, b += K (r - b),
+        P = (I - K) P (I - K)^T + K R K^T. R knows that the TOF's noise is common to a module's
+        actuators and that their differences (the module's bend, from the IMUs) are observed
+        all but exactly: one window corrects how the actuators of a module differ almost
+        fully, where a filter per actuator took about half of it (and left the bend, which the
+        lever of the modules above multiplies, up to 1.2 mm wrong at the tip). Also learns the
+        response gain from the innovation, and stops the move on a sensor fault. Returns False
+        then.
         """
         nu = residual - self.bias  # innovation
         allowed = self.jump_max_m + 0.35 * np.abs(self._pending_change)
@@ -1013,12 +1097,21 @@ class ClosedLoop:
                 self.gain_known[row, j] = True
         self._pending_change[:] = 0.0
         self._pending_valve[:] = 0
+        P = self.bias_cov
         if math.isfinite(self.bias_t):
-            self.bias_var = self.bias_var + self.drift_sigma_m ** 2 * max(0.0, now_s - self.bias_t)
-        R = self.obs_sigma_m ** 2 * (0.4 / max(duration_s, 0.05))
-        K = np.where(np.isfinite(self.bias_var), self.bias_var / (self.bias_var + R), 1.0)
-        self.bias = self.bias + K * nu
-        self.bias_var = np.where(np.isfinite(self.bias_var), (1 - K) * self.bias_var, R)
+            P[np.diag_indices_from(P)] += self.drift_sigma_m ** 2 * max(0.0, now_s - self.bias_t)
+        unknown = self._bias_unknown
+        if unknown.any():  # never observed: a prior far wider than any observation
+            P[unknown, :] = 0.0
+            P[:, unknown] = 0.0
+            P[unknown, unknown] = 1.0
+        R = self._obs_R * (0.4 / max(duration_s, 0.05))
+        K = np.linalg.solve(P + R, P).T  # K = P (P + R)^-1 (P, R symmetric)
+        IK = np.eye(len(nu)) - K
+        self.bias = self.bias + K @ nu
+        P = IK @ P @ IK.T + K @ R @ K.T  # Joseph form: stays symmetric, positive
+        self.bias_cov = 0.5 * (P + P.T)
+        self._bias_unknown = np.zeros_like(unknown)
         self.bias_t = now_s
         return True
 
@@ -1039,9 +1132,11 @@ class ClosedLoop:
         bound (:meth:`_durations`) holds every pulse ``limit_sigmas`` standard deviations short
         of a limit, so a solution at the limit ends 1-2 mm short of its target ("held back").
         The room is ``limit_room_m`` and doubles (up to ``limit_room_max_m``) each cycle the bound
-        held a pulse back; with redundancy most targets have such a solution. One that keeps
-        room may miss the target by 0.3 of the acceptance (0.45 mm of 1.5 mm); without one,
-        the limits themselves.
+        held a pulse back, tried from there down to 0.5 mm in 0.5 mm steps; with redundancy most
+        targets have such a solution. One that keeps room may miss the target by 0.3 of the
+        acceptance (0.45 mm of 1.5 mm); without one, the limits themselves. Actuators pinned
+        where the bound held them (``pin_held``) stay there, unless that leaves no room inside
+        the limits.
         """
         start = np.clip(l_hat, self.lo_cmd, self.hi_cmd)
         if full:
@@ -1052,18 +1147,24 @@ class ClosedLoop:
         accept_room = 0.3 * (self.tolerance_m - self.margin_m)
         floor = self.model.vent_floor()
         best = None
-        # rooms from the one grown so far down to the base room in 0.5 mm steps, then none
+        # rooms from the one grown so far down in 0.5 mm steps (below the base room too: 1 mm
+        # of room still ends closer than none), then none
         roomy = self._room_ok & (np.arange(self.geo.n_actuators) < self.n_free)
-        n = int(round((self._room_m - self.limit_room_m) / 0.5e-3))
-        rooms = [self.limit_room_m + k * 0.5e-3 for k in range(n, -1, -1)] if self.limit_room_m > 0 and roomy.any() else []
+        n = int(round(self._room_m / 0.5e-3))
+        rooms = [self._room_m - k * 0.5e-3 for k in range(n)] if self.limit_room_m > 0 and roomy.any() else []
         stages = [(r, m) for r in rooms + [0.0] for m in (self.floor_margin_m, 0.3e-3)]
         for room, margin in stages:
             edge = np.where(roomy, room, 0.0)
             lo_b, hi_b = self.lo_cmd + edge, self.hi_cmd - edge
+            if self._pinned:  # where the bound held them back; a pin outside the box yields to it
+                lo_p, hi_p = np.maximum(lo_b, self._pin_lo), np.minimum(hi_b, self._pin_hi)
+                ok = lo_p <= hi_p
+                lo_b, hi_b = np.where(ok, lo_p, lo_b), np.where(ok, hi_p, hi_b)
             lo = np.maximum(lo_b, np.minimum(floor + margin, start))
             if np.any(lo > hi_b):
                 continue
-            geo = boxed(self.geo, lo, hi_b) if (room > 0 or np.any(lo > self.lo_cmd + 1e-9)) else self.geo_ik
+            geo = boxed(self.geo, lo, hi_b) if (room > 0 or np.any(lo > self.lo_cmd + 1e-9)
+                                                or np.any(hi_b < self.hi_cmd - 1e-9)) else self.geo_ik
             s0 = np.clip(start, lo, hi_b)
             ik = solve_target(geo, target, platform, s0)
             if ik.residual <= (accept_room if room > 0 else accept):
@@ -1077,6 +1178,8 @@ class ClosedLoop:
                                 ik, cost = alt, c
                 return ik
             best = ik if best is None or ik.residual < best.residual else best
+        if best is None:  # pins and floors left no box: the limits alone
+            best = solve_target(self.geo_ik, target, platform, start)
         return best
 
     def _time_cost(self, goal, l_hat) -> float:
@@ -1085,22 +1188,16 @@ class ClosedLoop:
         return float(np.max(T) + 0.05 * np.sum(T))
 
     def _position_sigma(self, lengths: np.ndarray) -> float:
-        """Standard deviation [m] of the platform position that the mismatch variance P implies.
-
-        sigma^2 = sum over modules of |sum_j J_j sqrt(P_j)|^2 (J = dp/dl): the actuators of one
-        module are taken as fully correlated (they share its TOF), modules as independent.
-        """
+        """Standard deviation [m] of the platform position that the mismatch covariance P implies:
+        sigma^2 = trace(J^T P J) (J = dp/dl, (N, 3)); an actuator never observed counts 1 m."""
         N = self.geo.n_actuators
         eps = 1e-6
         batch = lengths[None, :] + np.vstack([np.zeros(N), eps * np.eye(N)])
         pos = kin.fk_lengths(self.geo, batch).platform(self.k)
         J = (pos[1:] - pos[0]) / eps  # (N, 3)
-        sd = np.sqrt(np.where(np.isfinite(self.bias_var), self.bias_var, 1.0))
-        total = 0.0
-        for m in range(self.geo.n_modules):
-            a, b = self.geo.offsets[m], self.geo.offsets[m + 1]
-            total += float(np.sum((sd[a:b, None] * J[a:b]).sum(axis=0) ** 2))
-        return math.sqrt(total)
+        P = np.where(self._bias_unknown[:, None] | self._bias_unknown[None, :], 0.0, self.bias_cov)
+        P[self._bias_unknown, self._bias_unknown] = 1.0
+        return math.sqrt(max(0.0, float(np.trace(J.T @ P @ J))))
 
     def _error(self, lengths: np.ndarray) -> float:
         pos = kin.fk_lengths(self.geo, lengths).platform(self.k)
@@ -1135,7 +1232,7 @@ class ClosedLoop:
         if ik.residual > accept:
             # the actuators cannot reach the target soon (vent floors): go to the closest point
             gap = float(np.linalg.norm(kin.fk_lengths(self.geo, l_hat).platform(self.k) - ik.position))
-            if gap <= accept:
+            if gap <= accept and not self._pinned:  # (pinned: closer is closer; it ends when it stops gaining)
                 self._finish(
                     "failed",
                     f"not reachable now: the closest point within the vent floors (the first-cycle set of "
@@ -1144,6 +1241,16 @@ class ClosedLoop:
                 )
                 return
         self._errors.append(self.error_m)
+        if len(self._errors) >= 4 and self._errors[-1] > 0.8 * self._errors[-4] and self.error_m > accept \
+                and self.pin_held and self._capped.any() and not self._pinned:
+            # three cycles held back by the safety bound at a limit: pin the actuators it holds
+            # where they are and let the others make up for them (with redundancy they often can)
+            held = self._capped & (self._capped_valve == Valve.INFLATE)
+            self._pin_hi = np.where(held, l_hat + self.PIN_SLACK_M, self._pin_hi)
+            held = self._capped & (self._capped_valve == Valve.VENT)
+            self._pin_lo = np.where(held, l_hat - self.PIN_SLACK_M, self._pin_lo)
+            self._errors = [self.error_m]
+            ik = self._solve(self.target, self.platform, l_hat)
         if len(self._errors) >= 4 and self._errors[-1] > 0.8 * self._errors[-4]:
             # three cycles gained less than 20 %: held back at a limit or a floor, or noise
             if self.error_m <= self.tolerance_m:
@@ -1163,6 +1270,7 @@ class ClosedLoop:
         valve = np.where(free, valve, 0)
         g = np.where(valve == Valve.VENT, self.gain[1], self.gain[0])
         T = self._durations(valve, goal, g, H)
+        self._capped_valve = np.where(self._capped, valve, 0)
         if self._capped.any():  # the bound held a pulse back: look for lengths farther inside next cycle
             self._room_m = min(2.0 * self._room_m, self.limit_room_max_m)
         # the firmware's fill counter: never run into it
@@ -1173,6 +1281,10 @@ class ClosedLoop:
         send = (valve != 0) & (T >= self.min_pulse_s)
         if over.any() and not send.any():
             j = int(np.flatnonzero(over)[0])
+            if self.error_m <= self.tolerance_m and self._pinned:
+                self._finish("reached", f"within tolerance ({self.error_m * 1e3:.1f} mm); closer is held back by the "
+                             "length limits and the fill limit", close=False)
+                return
             self._finish(
                 "failed",
                 f"fill limit: actuator {self.module_of[j] + 1}.{self.index_in_module[j]} has "
@@ -1220,9 +1332,12 @@ class ClosedLoop:
             known = self.gain_known[0 if valve[j] == Valve.INFLATE else 1, j]
             sg = self.gain_sigma if known else self.gain_sigma_unknown
             self.bias[j] += (g[j] - 1.0) * change[j]
-            self.bias_var[j] += (sg * change[j]) ** 2
+            self.bias_cov[j, j] += (sg * change[j]) ** 2
             self._pending_change[j] += change[j]
             self._pending_valve[j] = valve[j]
+
+    #: An actuator pinned where the safety bound held it back may still go this far [m].
+    PIN_SLACK_M = 0.1e-3
 
     #: A chained pulse is sent this long before the running one ends [s].
     CHAIN_LEAD_S = 0.05
@@ -1410,7 +1525,8 @@ class PIDLoop(ClosedLoop):
     def _fuse(self, residual, duration_s, now_s) -> bool:
         """The PID uses the window's mean observation as it is (no model, no filter)."""
         self.bias = np.asarray(residual, float).copy()
-        self.bias_var = np.full(self.geo.n_actuators, self.obs_sigma_m ** 2)
+        self.bias_cov = np.eye(self.geo.n_actuators) * self.obs_sigma_m ** 2
+        self._bias_unknown = np.zeros(self.geo.n_actuators, bool)
         self.bias_t = now_s
         return True
 
