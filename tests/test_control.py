@@ -381,16 +381,22 @@ def _first_fill(loop, robot, target, start, seen=None, until_s=1.5):
     return t, inf[3]
 
 
+def _actuator_0_to_length_max(robot):
+    """Module 1's platform where its actuator 0 is at length_max and the others at 52 mm, from
+    52 mm everywhere: (start (N,) [m], target (3,) [m], length_max of every actuator (N,) [m])."""
+    geo = kin.Geometry.of(robot)
+    hi = geo.flat_limits()[1]
+    start = np.full(robot.n_actuators, 0.052)
+    goal = start.copy()
+    goal[0] = hi[0]
+    return start, kin.fk_lengths(geo, goal).platform(0), hi
+
+
 def test_a_fill_toward_length_max_is_shorter_the_more_sigmas_the_limit_keeps(robot):
     """Module 1's actuator 0 asked for length_max: the first fill is capped by the estimate's
     uncertainty (``limit_sigmas`` standard deviations of it): the more sigmas, the shorter the
     fill, and the further below the limit it settles on the loop's model."""
-    geo = kin.Geometry.of(robot)
-    lo, hi = geo.flat_limits()
-    start = np.full(robot.n_actuators, 0.052)
-    goal = start.copy()
-    goal[0] = hi[0]
-    target = kin.fk_lengths(geo, goal).platform(0)
+    start, target, hi = _actuator_0_to_length_max(robot)
     fills, peaks = {}, {}
     for k in (0.0, 2.0, 3.0):
         loop = ClosedLoop(robot, _Recorder(), limit_sigmas=k)
@@ -482,12 +488,7 @@ def test_four_actuator_modules_get_no_room_along_the_mode_no_sensor_sees():
 def test_a_learned_gain_below_one_buys_no_longer_fill_next_to_the_limit(robot):
     """A gain learned from a few noisy windows can be 25 % low; the safety bound takes it as 1,
     so a fill toward length_max is no longer than with the model's own gain (the aim may use it)."""
-    geo = kin.Geometry.of(robot)
-    lo, hi = geo.flat_limits()
-    start = np.full(robot.n_actuators, 0.052)
-    goal = start.copy()
-    goal[0] = hi[0]
-    target = kin.fk_lengths(geo, goal).platform(0)
+    start, target, _ = _actuator_0_to_length_max(robot)
     fills = {}
     for gain in (1.0, 0.8):
         loop = ClosedLoop(robot, _Recorder())
