@@ -1241,18 +1241,19 @@ class ClosedLoop:
                 )
                 return
         self._errors.append(self.error_m)
-        if len(self._errors) >= 4 and self._errors[-1] > 0.8 * self._errors[-4] and self.error_m > accept \
-                and self.pin_held and self._capped.any() and not self._pinned:
-            # three cycles held back by the safety bound at a limit: pin the actuators it holds
-            # where they are and let the others make up for them (with redundancy they often can)
+        # three cycles gained less than 20 %: held back at a limit or a floor, or noise
+        stalled = len(self._errors) >= 4 and self._errors[-1] > 0.8 * self._errors[-4]
+        if stalled and self.error_m > accept and self.pin_held and self._capped.any() and not self._pinned:
+            # held back by the safety bound at a limit: pin the actuators it holds where they
+            # are and let the others make up for them (with redundancy they often can)
             held = self._capped & (self._capped_valve == Valve.INFLATE)
             self._pin_hi = np.where(held, l_hat + self.PIN_SLACK_M, self._pin_hi)
             held = self._capped & (self._capped_valve == Valve.VENT)
             self._pin_lo = np.where(held, l_hat - self.PIN_SLACK_M, self._pin_lo)
             self._errors = [self.error_m]
             ik = self._solve(self.target, self.platform, l_hat)
-        if len(self._errors) >= 4 and self._errors[-1] > 0.8 * self._errors[-4]:
-            # three cycles gained less than 20 %: held back at a limit or a floor, or noise
+            stalled = False
+        if stalled:
             if self.error_m <= self.tolerance_m:
                 self._finish("reached", f"within tolerance ({self.error_m * 1e3:.1f} mm); closer is held back "
                              "by the length limits or the vent floors", close=False)
