@@ -651,3 +651,16 @@ def test_a_target_next_to_the_limits_is_reached_by_pinning_the_actuators_the_bou
     assert was_pinned and pinned.observed_error_m <= accept and pinned.status.reason == ""
     assert held.observed_error_m > accept and "held back" in held.status.reason
     assert pinned.true_error_m < held.true_error_m
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"tolerance_m": 0.0}, "tolerance_m must be > 0"),
+    ({"timeout_s": -1.0}, "timeout_s must be > 0"),
+    ({"margin_m": 3 * MM}, r"margin_m must be in \[0, tolerance_m\)"),
+    ({"obs_sigma_m": 0.0}, "obs_sigma_m and obs_diff_sigma_m must be > 0"),
+    ({"obs_diff_sigma_m": -0.1 * MM}, "obs_sigma_m and obs_diff_sigma_m must be > 0"),
+    ({"limit_sigmas": -1.0}, "limit_sigmas must be >= 0"),
+])
+def test_the_loop_refuses_parameters_that_make_no_sense(robot, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ClosedLoop(robot, _Recorder(), **kwargs)
