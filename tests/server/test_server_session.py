@@ -153,6 +153,30 @@ def test_set_target_answers_with_an_ik_preview_and_the_latest_wins(server, clien
     assert e["code"] == "invalid_target" and e["message"].startswith("position_mm[2]")
 
 
+def test_the_same_target_sent_again_keeps_its_preview(server, clients):
+    """A slider's press and release send the same target twice: the preview stays (it was
+    cleared until the IK ran again, and a browser test read a state without it); another
+    target clears it at once (no stale preview)."""
+    import asyncio
+
+    op = clients(server, "operator")
+    op.state(lambda s: s["valid"])
+    svc = server.service
+    near = reachable_tip_mm(svc.robot, [51, 50, 52, 50, 49, 51])
+    op.send({"type": "set_target", "position_mm": near})
+    op.state(lambda s: s["target"] is not None and s["target"]["position_mm"] == pytest.approx(near, abs=1e-3))
+
+    async def preview_after(position_mm):  # on the server's loop: nothing runs in between
+        svc._set_target(None, position_mm, "test")
+        return svc.target.preview is not None
+
+    def on_loop(position_mm):
+        return asyncio.run_coroutine_threadsafe(preview_after(position_mm), svc.loop).result(5)
+
+    assert on_loop(near)
+    assert not on_loop([near[0] + 1.0, near[1], near[2]])
+
+
 def test_malformed_messages_get_an_error_and_keep_the_connection(server, clients):
     c = clients(server, "viewer")
     cases = [("{not json", "bad_json"), ("[1, 2]", "bad_message"), ('{"type": "fly"}', "unknown_type"),

@@ -118,8 +118,11 @@ describe('XR (iwer, Meta Quest 3 emulation, immersive-ar)', () => {
     assert.equal(await app(() => window.__softtwin.app.sm.platform), null, 'the tip');
     await press('control:slider-z@0.45');
     await waitFor(page, () => window.__softtwin.app.sm.targetSet, null, { what: 'target set by the slider' });
-    await waitFor(page, () => window.__softtwin.app.latest?.target?.lengths_mm?.length > 0, null, { what: 'IK preview' });
-    const tg = await app(() => ({ slider: window.__softtwin.app.target, server: window.__softtwin.app.latest.target }));
+    // one evaluation: a later state may clear the preview again while the server recomputes it
+    const tg = await waitFor(page, () => {
+      const t = window.__softtwin.app.latest?.target;
+      return t?.lengths_mm?.length > 0 ? { slider: window.__softtwin.app.target, server: t } : null;
+    }, null, { what: 'IK preview' });
     assert.equal(tg.server.reachable, true, JSON.stringify(tg));
     await shot(page, 'web-xr-2-target');
     const nMoves = frames.sent.filter((f) => f.m.type === 'move').length;

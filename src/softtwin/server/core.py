@@ -1273,11 +1273,11 @@ class RobotService:
     def _set_target(self, platform, position_mm, ref: str) -> _Target:
         platform, pos = self._check_target(platform, position_mm, ref)
         self._target_rev += 1
-        self.target = _Target(platform, pos, self._target_rev,
-                              self.target.preview if self.target is not None else None)
-        # the preview of a previous target is not this one's: it is replaced when the IK is done
-        if self.target.preview is not None:
-            self.target.preview = None
+        prev = self.target
+        # the preview of a previous target is not this one's (it comes when the IK is done);
+        # the same target again (a slider's press and release) keeps it: no flicker
+        same = prev is not None and prev.platform == platform and np.array_equal(prev.position, pos)
+        self.target = _Target(platform, pos, self._target_rev, prev.preview if same else None)
         self._schedule_ik()
         return self.target
 
