@@ -664,3 +664,41 @@ def test_a_target_next_to_the_limits_is_reached_by_pinning_the_actuators_the_bou
 def test_the_loop_refuses_parameters_that_make_no_sense(robot, kwargs, match):
     with pytest.raises(ValueError, match=match):
         ClosedLoop(robot, _Recorder(), **kwargs)
+
+
+def _fill_window(loop, j, d, nu, t):
+    """Fuse a window after a fill of model change ``d`` [m] on actuator ``j`` whose innovation is
+    ``nu`` [m] (the others' zero)."""
+    loop._pending_change[j], loop._pending_valve[j] = d, Valve.INFLATE
+    r = loop.bias.copy()
+    r[j] += nu
+    assert loop._fuse(r, 0.4, t)
+
+
+def test_the_learned_gain_converges_to_a_stronger_actuators_and_grows_sure(robot):
+    """Fills of 8 mm on an actuator 10 % stronger than the model (noise-free windows): the gain
+    goes to 1.1, and its variance shrinks to the floor the process noise keeps."""
+    loop = _loop_with_prior(robot, 1.5 ** 2 * observation_covariance(kin.Geometry.of(robot), 1.0 * MM, 0.1 * MM))
+    var = [loop.gain_var[0, 0]]
+    for k in range(12):
+        d = 8 * MM
+        _fill_window(loop, 0, d, (1.1 - loop.gain[0, 0]) * d, 1.0 + k)
+        var.append(loop.gain_var[0, 0])
+    assert loop.gain[0, 0] == pytest.approx(1.1, abs=0.01) and loop.gain_known[0, 0]
+    assert all(b < a for a, b in zip(var[:4], var[1:5]))
+    assert var[-1] < 0.25 * var[0] and var[-1] >= ClosedLoop.GAIN_Q
+
+
+def test_one_noisy_window_moves_a_well_known_gain_less_than_a_new_one(robot):
+    """The same 0.8 mm innovation after an 8 mm fill (a TOF window's noise) moves a gain learned
+    from six windows much less than a gain never measured: the secant update moved both alike,
+    which left a nominal actuator's gain at 1.16 (benchmark seed 73)."""
+    R = observation_covariance(kin.Geometry.of(robot), 1.0 * MM, 0.1 * MM)
+    fresh = _loop_with_prior(robot, 1.5 ** 2 * R)
+    _fill_window(fresh, 0, 8 * MM, 0.8 * MM, 1.0)
+    learned = _loop_with_prior(robot, 1.5 ** 2 * R)
+    for k in range(6):
+        _fill_window(learned, 0, 8 * MM, 0.0, 1.0 + k)
+    g0 = learned.gain[0, 0]
+    _fill_window(learned, 0, 8 * MM, 0.8 * MM, 7.0)
+    assert fresh.gain[0, 0] - 1.0 > 2.0 * (learned.gain[0, 0] - g0) > 0

@@ -24,7 +24,7 @@ One *cycle* (docs/control.md has the equations and the figures):
    correction of everything the feed-forward gets wrong: rest length, stroke, creep), with the
    observation's noise as the sensors make it: common to a module's actuators (its TOF), all
    but none in how they differ (its bend, from the IMUs); the response gain g of each actuator
-   learned from the innovations (secant update);
+   learned from the innovations (a scalar Kalman filter per actuator and direction);
    l_hat = L_model + b. Reached when |FK(l_hat) - target| <= ``tolerance_m - margin_m`` and the
    estimate is sure enough (error + ``confidence`` sigma <= tolerance, else one more window);
    otherwise the next cycle, until the time-out or the iteration cap.
@@ -737,6 +737,7 @@ class ClosedLoop:
         # learned per actuator, kept across moves: response gain of fills [0] and vents [1]
         self.gain = np.ones((2, N))
         self.gain_known = np.zeros((2, N), bool)
+        self.gain_var = np.full((2, N), self.gain_sigma_unknown ** 2)  # its variance
         # mismatch filter: b = l - L_model (mean), its covariance P (block-diagonal by module;
         # an actuator never observed is unknown), when last observed
         self.bias = np.zeros(N)
@@ -1086,14 +1087,18 @@ class ClosedLoop:
                 self._finish("failed", reason, close=True)
             self.reason = reason
             return False
-        # secant update of the response gain: observed change / model change = g + nu / dL
+        R = self._obs_R * (0.4 / max(duration_s, 0.05))
+        # the response gain, a scalar Kalman filter per actuator and direction: the innovation
+        # is nu_j = (g_true - g) d + noise (P_jj + R_jj, the pulse's share in P counted again,
+        # on the safe side): K = V d / (V d^2 + P_jj + R_jj), g += K nu_j, V = (1 - K d) V + q
         for j in np.flatnonzero(self._pending_valve):
             d = self._pending_change[j]
-            if abs(d) > 3e-3:
+            if abs(d) > 3e-3 and not self._bias_unknown[j]:
                 row = 0 if self._pending_valve[j] == Valve.INFLATE else 1
-                rho = float(np.clip(self.gain[row, j] + nu[j] / d, 0.7, 1.4))
-                w = 0.5 * min(1.0, abs(d) / 6e-3)
-                self.gain[row, j] = math.exp((1 - w) * math.log(self.gain[row, j]) + w * math.log(rho))
+                V = self.gain_var[row, j]
+                Kg = V * d / (V * d * d + self.bias_cov[j, j] + R[j, j])
+                self.gain[row, j] = float(np.clip(self.gain[row, j] + Kg * nu[j], 0.7, 1.4))
+                self.gain_var[row, j] = max(V * (1.0 - Kg * d), 0.0) + self.GAIN_Q
                 self.gain_known[row, j] = True
         self._pending_change[:] = 0.0
         self._pending_valve[:] = 0
@@ -1105,7 +1110,6 @@ class ClosedLoop:
             P[unknown, :] = 0.0
             P[:, unknown] = 0.0
             P[unknown, unknown] = 1.0
-        R = self._obs_R * (0.4 / max(duration_s, 0.05))
         K = np.linalg.solve(P + R, P).T  # K = P (P + R)^-1 (P, R symmetric)
         IK = np.eye(len(nu)) - K
         self.bias = self.bias + K @ nu
@@ -1336,6 +1340,9 @@ class ClosedLoop:
             self.bias_cov[j, j] += (sg * change[j]) ** 2
             self._pending_change[j] += change[j]
             self._pending_valve[j] = valve[j]
+
+    #: Process noise of a learned gain per update (it drifts, and depends on the pulse's size).
+    GAIN_Q = 0.015 ** 2
 
     #: An actuator pinned where the safety bound held it back may still go this far [m].
     PIN_SLACK_M = 0.1e-3
