@@ -890,6 +890,17 @@ class ClosedLoop:
         """Some actuator is pinned where the safety bound held it back (this move)."""
         return bool(np.isfinite(self._pin_lo).any() or np.isfinite(self._pin_hi).any())
 
+    def _prior_cov(self) -> np.ndarray:
+        """P, (N, N) [m^2], with every actuator never observed an independent 1 m^2 prior
+        (far wider than any observation)."""
+        P = self.bias_cov.copy()
+        u = self._bias_unknown
+        if u.any():
+            P[u, :] = 0.0
+            P[:, u] = 0.0
+            P[u, u] = 1.0
+        return P
+
     @property
     def bias_var(self) -> np.ndarray:
         """Variance of each actuator's mismatch, diag(P), (N,) [m^2]; inf if never observed."""
@@ -1102,20 +1113,15 @@ class ClosedLoop:
                 self.gain_known[row, j] = True
         self._pending_change[:] = 0.0
         self._pending_valve[:] = 0
-        P = self.bias_cov
         if math.isfinite(self.bias_t):
-            P[np.diag_indices_from(P)] += self.drift_sigma_m ** 2 * max(0.0, now_s - self.bias_t)
-        unknown = self._bias_unknown
-        if unknown.any():  # never observed: a prior far wider than any observation
-            P[unknown, :] = 0.0
-            P[:, unknown] = 0.0
-            P[unknown, unknown] = 1.0
+            self.bias_cov[np.diag_indices_from(self.bias_cov)] += self.drift_sigma_m ** 2 * max(0.0, now_s - self.bias_t)
+        P = self._prior_cov()
         K = np.linalg.solve(P + R, P).T  # K = P (P + R)^-1 (P, R symmetric)
         IK = np.eye(len(nu)) - K
         self.bias = self.bias + K @ nu
         P = IK @ P @ IK.T + K @ R @ K.T  # Joseph form: stays symmetric, positive
         self.bias_cov = 0.5 * (P + P.T)
-        self._bias_unknown = np.zeros_like(unknown)
+        self._bias_unknown[:] = False
         self.bias_t = now_s
         return True
 
@@ -1199,8 +1205,7 @@ class ClosedLoop:
         batch = lengths[None, :] + np.vstack([np.zeros(N), eps * np.eye(N)])
         pos = kin.fk_lengths(self.geo, batch).platform(self.k)
         J = (pos[1:] - pos[0]) / eps  # (N, 3)
-        P = np.where(self._bias_unknown[:, None] | self._bias_unknown[None, :], 0.0, self.bias_cov)
-        P[self._bias_unknown, self._bias_unknown] = 1.0
+        P = self._prior_cov()
         return math.sqrt(max(0.0, float(np.trace(J.T @ P @ J))))
 
     def _error(self, lengths: np.ndarray) -> float:
