@@ -8,8 +8,8 @@ ROBOTS = REPO / "robots"
 
 
 def peter_data_dir() -> Path:
-    """The real PETER measurements: $SOFTTWIN_PETER_DATA or ../shared/data/peter."""
-    return Path(os.environ.get("SOFTTWIN_PETER_DATA", REPO.parent / "shared" / "data" / "peter"))
+    """The real PETER measurements: $SOFTTWIN_PETER_DATA or the repository's data/peter."""
+    return Path(os.environ.get("SOFTTWIN_PETER_DATA", REPO / "data" / "peter"))
 
 
 @pytest.fixture
@@ -22,6 +22,5 @@ def peter():
 @pytest.fixture
 def peter_data():
     d = peter_data_dir()
-    if not d.is_dir():
-        pytest.skip(f"real PETER data not found at {d} (set SOFTTWIN_PETER_DATA)")
+    assert d.is_dir(), f"real PETER data not found at {d} (the repository's data/peter, or $SOFTTWIN_PETER_DATA)"
     return d

@@ -10,17 +10,14 @@ import numpy as np
 import pytest
 
 from softtwin import calibrate as cal
-from softtwin.peterdata import load_camera_heights, load_step_responses, peter_data_dir
+from softtwin.peterdata import load_camera_heights, load_step_responses, require_peter_data_dir
 from softtwin.twin.plant import ActuatorParams
 from softtwin.twin.sensors import SensorParams
 
 
 @pytest.fixture(scope="module")
 def data_dir():
-    d = peter_data_dir()
-    if d is None:
-        pytest.skip("real PETER data not found (set SOFTTWIN_PETER_DATA or check out ../shared)")
-    return d
+    return require_peter_data_dir()  # the repository's data/peter: never skipped
 
 
 @pytest.fixture(scope="module")

@@ -12,10 +12,7 @@ from softtwin import peterdata as pd
 
 @pytest.fixture(scope="module")
 def data_dir():
-    d = pd.peter_data_dir()
-    if d is None:
-        pytest.skip("real PETER data not found (set SOFTTWIN_PETER_DATA or check out ../shared)")
-    return d
+    return pd.require_peter_data_dir()  # the repository's data/peter: never skipped
 
 
 @pytest.fixture(scope="module")
@@ -213,3 +210,28 @@ def test_the_data_folder_can_be_moved_with_an_environment_variable(tmp_path, mon
     assert pd.step_response_files() == []
     monkeypatch.setenv("SOFTTWIN_PETER_DATA", str(tmp_path / "absent"))
     assert pd.peter_data_dir() is None
+    with pytest.raises(FileNotFoundError, match=r"absent \(from \$SOFTTWIN_PETER_DATA\).*set SOFTTWIN_PETER_DATA"):
+        pd.require_peter_data_dir()
+    with pytest.raises(FileNotFoundError, match="SOFTTWIN_PETER_DATA"):
+        pd.load_step_responses()
+
+
+def test_by_default_the_data_are_the_repositorys_own(monkeypatch):
+    from pathlib import Path
+
+    monkeypatch.delenv("SOFTTWIN_PETER_DATA", raising=False)
+    repo = Path(__file__).resolve().parents[1]
+    assert pd.DEFAULT_DATA_DIR == repo / "data" / "peter"
+    assert pd.peter_data_dir() == pd.require_peter_data_dir() == repo / "data" / "peter"
+    assert len(pd.step_response_files()) == 6
+
+
+def test_an_installed_package_without_the_data_says_where_it_looked(tmp_path, monkeypatch):
+    monkeypatch.delenv("SOFTTWIN_PETER_DATA", raising=False)
+    monkeypatch.setattr(pd, "DEFAULT_DATA_DIR", tmp_path / "site-packages" / "data" / "peter")
+    assert pd.peter_data_dir() is None
+    with pytest.raises(FileNotFoundError) as err:
+        pd.require_peter_data_dir()
+    msg = str(err.value)
+    assert str(tmp_path / "site-packages" / "data" / "peter") in msg
+    assert "export SOFTTWIN_PETER_DATA=" in msg

@@ -1,4 +1,4 @@
-// BNO055 Euler -> protocol roll/pitch: checked against the DESIGN.md definition of n.
+// BNO055 Euler -> protocol roll/pitch: checked against the docs/design.md definition of n.
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -13,7 +13,7 @@ struct Vec {
   double x, y, z;
 };
 
-// DESIGN.md: n = Rx(roll) Ry(pitch) e_z
+// docs/design.md: n = Rx(roll) Ry(pitch) e_z
 Vec n_from_protocol(double roll_deg, double pitch_deg) {
   double r = roll_deg * M_PI / 180, p = pitch_deg * M_PI / 180;
   return {std::sin(p), -std::sin(r) * std::cos(p), std::cos(r) * std::cos(p)};

@@ -15,7 +15,7 @@ topic              schema                          what
                                                    tip, move error and mode, for the Plot panel
 =================  ==============================  ===========================================
 
-Frames and units are DESIGN.md's: ``world`` is the robot base, Z up, metres in the scene and
+Frames and units are docs/design.md's: ``world`` is the robot base, Z up, metres in the scene and
 transforms, explicit ``_mm`` / ``_deg`` in ``/sensors``. ``docs/foxglove-layout.json`` is a
 layout with a 3D panel and plots of these topics.
 

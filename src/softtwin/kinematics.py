@@ -1,6 +1,6 @@
 """Kinematics of modular parallel soft robots, vectorised over time (any leading batch shape).
 
-Conventions are those of DESIGN.md: world = base frame, Z up, +X towards actuator 0 of module 1;
+Conventions are those of docs/design.md: world = base frame, Z up, +X towards actuator 0 of module 1;
 module i has a lower platform frame B_i and an upper platform frame U_i; actuator j of a module
 with n actuators is attached at p_j = r [cos a_j, sin a_j, 0], a_j = 2 pi j / n, in both;
 B_{i+1} = U_i moved d_i along U_i's z axis; the tip is U_N moved ``tool_offset`` along its z.
@@ -329,7 +329,7 @@ def _sensor_normal_rel(geo: Geometry, i, R_B, roll, pitch):
 
 
 def rigid_from_sensors(geo: Geometry, h, roll, pitch) -> Pose:
-    """The paper's observer model, exactly as DESIGN.md states it.
+    """The paper's observer model, exactly as docs/design.md states it.
 
     Parameters
     ----------

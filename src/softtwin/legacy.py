@@ -34,7 +34,7 @@ sense here, so that the server can drive either. What differs, and why:
 - Telemetry: the adapter polls ``M`` at ``poll_hz`` and delivers
   :class:`softtwin.link.ImuSample` objects in radians; ``t_s`` is the host arrival time
   (``time.monotonic``): the board sends no clock. Roll and pitch are taken to follow the
-  DESIGN.md convention (n = Rx(roll) Ry(pitch) e_z); the field order of the answer is
+  docs/design.md convention (n = Rx(roll) Ry(pitch) e_z); the field order of the answer is
   ``euler_order`` (default ``yaw,roll,pitch`` per module, the BNO055's Euler order).
 """
 

@@ -215,7 +215,7 @@ class TofSample:
 
 @dataclass(frozen=True, slots=True)
 class ImuSample:
-    """One IMU reading in SI: n = Rx(roll) Ry(pitch) e_z (DESIGN.md).
+    """One IMU reading in SI: n = Rx(roll) Ry(pitch) e_z (docs/design.md).
 
     Attributes
     ----------

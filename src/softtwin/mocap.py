@@ -18,7 +18,7 @@ rotations are kept as quaternions (x, y, z, w) (``Rotation Type`` Quaternion, or
 degrees, read as rotations about the fixed axes in the named order; prefer Quaternion exports).
 
 Robot frame (:func:`to_robot`): Motive's default axis convention is **Y up** (right-handed,
-X and Z horizontal). The robot's world frame is **Z up** (DESIGN.md). ``axes="y-up"`` (default)
+X and Z horizontal). The robot's world frame is **Z up** (docs/design.md). ``axes="y-up"`` (default)
 maps Motive (X, Y, Z) to (X, -Z, Y): a +90 deg rotation about X, so it stays right-handed and
 Motive's up becomes +Z. ``axes="z-up"`` is for takes exported with Motive's Z-up convention
 (identity), and any mapping can be spelled out (``"x,-z,y"``). Then a rigid transform puts the

@@ -1,6 +1,7 @@
-"""Parsers for the real PETER measurement files (``shared/data/peter/``).
+"""Parsers for the real PETER measurement files (the repository's ``data/peter/``).
 
-These are the only real measurements the project has (see ``shared/data/peter/README.md``).
+These are the only real measurements the project has (see ``data/peter/README.md``: where
+they come from, their licence, what they show).
 The files were written by the upstream logging scripts and carry their artefacts; the
 parsers here read them defensively and never raise on bad content: every line that cannot
 be used is skipped and reported as a :class:`LineIssue` (1-based line number, the text, the
@@ -53,7 +54,10 @@ __all__ = [
     "TofStream",
     "StreamInput",
     "CameraHeights",
+    "DATA_ENV",
+    "DEFAULT_DATA_DIR",
     "peter_data_dir",
+    "require_peter_data_dir",
     "step_response_files",
     "load_step_response",
     "load_step_responses",
@@ -102,21 +106,53 @@ def _read_lines(path: Path) -> list[str]:
     return text.splitlines()
 
 
+#: Environment variable that names another folder of PETER data.
+DATA_ENV = "SOFTTWIN_PETER_DATA"
+
+#: The repository's ``data/peter``, found from this file (``src/softtwin/peterdata.py``): present
+#: in a checkout and in an editable install; absent when the package is installed from a wheel.
+DEFAULT_DATA_DIR = Path(__file__).resolve().parents[2] / "data" / "peter"
+
+
+def _data_dir_candidate() -> Path:
+    env = os.environ.get(DATA_ENV)
+    return Path(env) if env else DEFAULT_DATA_DIR
+
+
 def peter_data_dir() -> Path | None:
     """Folder of the real PETER data, or None when it is absent.
 
-    ``$SOFTTWIN_PETER_DATA`` if set, else ``<repo>/../shared/data/peter`` (the layout of a
-    checkout beside ``shared/``).
+    ``$SOFTTWIN_PETER_DATA`` if set, else the repository's ``data/peter`` (found relative to
+    the package source). :func:`require_peter_data_dir` raises with an explanation instead.
     """
-    env = os.environ.get("SOFTTWIN_PETER_DATA")
-    cand = Path(env) if env else Path(__file__).resolve().parents[2].parent / "shared" / "data" / "peter"
+    cand = _data_dir_candidate()
     return cand if cand.is_dir() else None
 
 
+def require_peter_data_dir() -> Path:
+    """Folder of the real PETER data; ``FileNotFoundError`` saying where it looked when absent."""
+    cand = _data_dir_candidate()
+    if cand.is_dir():
+        return cand
+    if os.environ.get(DATA_ENV):
+        where = f"{cand} (from ${DATA_ENV})"
+    else:
+        where = f"{cand} (the repository's data/peter, relative to the package source)"
+    raise FileNotFoundError(
+        f"real PETER data not found: looked in {where}, which is not a folder. The data ship with "
+        f"the softtwin repository (data/peter/), not with an installed package: set {DATA_ENV} to "
+        f"that folder, e.g. export {DATA_ENV}=/path/to/softtwin/data/peter"
+    )
+
+
 def step_response_files(data_dir: Path | None = None) -> list[Path]:
-    """The TOF step-response files, sorted by name (empty list when the data are absent)."""
-    d = peter_data_dir() if data_dir is None else Path(data_dir)
-    if d is None or not (d / "tof-step-responses").is_dir():
+    """The TOF step-response files, sorted by name.
+
+    ``data_dir`` defaults to :func:`require_peter_data_dir` (which raises when no data folder is
+    found); a folder without ``tof-step-responses/`` gives an empty list.
+    """
+    d = require_peter_data_dir() if data_dir is None else Path(data_dir)
+    if not (d / "tof-step-responses").is_dir():
         return []
     return sorted((d / "tof-step-responses").glob("*.csv"))
 
@@ -360,7 +396,7 @@ def load_step_response(path: str | os.PathLike, vent_ratio: float = VENT_RATIO) 
 
 
 def load_step_responses(data_dir: Path | None = None, vent_ratio: float = VENT_RATIO) -> list[StepResponseLog]:
-    """Every step-response file of the data folder, parsed (empty when absent)."""
+    """Every step-response file of the data folder, parsed (see :func:`step_response_files`)."""
     return [load_step_response(p, vent_ratio) for p in step_response_files(data_dir)]
 
 

@@ -813,7 +813,7 @@ class TofFrame(_Typed):
 class ImuFrame(_Typed):
     """``IMU seq t_ms module roll_cdeg pitch_cdeg calib status``.
 
-    Roll and pitch as in DESIGN.md: n = Rx(roll) Ry(pitch) e_z, in centidegrees.
+    Roll and pitch as in docs/design.md: n = Rx(roll) Ry(pitch) e_z, in centidegrees.
     """
 
     VERB: ClassVar[str] = "IMU"

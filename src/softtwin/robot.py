@@ -1,4 +1,4 @@
-"""Robot descriptions: the TOML of DESIGN.md loaded into typed, validated objects.
+"""Robot descriptions: the TOML of docs/design.md loaded into typed, validated objects.
 
 A description is a list of modules from the base up. Every value is validated when it is read,
 and an invalid description is refused with a :class:`RobotError` that names the source (file),

@@ -1,4 +1,4 @@
-"""The sensor log CSV of DESIGN.md and the pose CSV that ``softtwin observe`` writes.
+"""The sensor log CSV of docs/design.md and the pose CSV that ``softtwin observe`` writes.
 
 Input: ``t_s,m1_tof_mm,m1_roll_deg,m1_pitch_deg,m2_tof_mm,...`` (seconds, mm, degrees). An
 empty cell means that sensor gave no new reading at that time. Rows are in time order.

@@ -242,10 +242,8 @@ def test_the_upstream_linear_model_is_47_mm_plus_31_mm_per_2000_ms():
 
 def test_the_default_plant_replays_the_real_step_responses_within_3_5_mm_and_beats_the_linear_model():
     from softtwin.calibrate import prepare_peter_log
-    from softtwin.peterdata import load_step_responses, peter_data_dir
+    from softtwin.peterdata import load_step_responses
 
-    if peter_data_dir() is None:
-        pytest.skip("real PETER data not found (set SOFTTWIN_PETER_DATA)")
     params = ActuatorParams()
     errs, lin = [], []
     for log in (prepare_peter_log(x) for x in load_step_responses()):

@@ -88,11 +88,9 @@ def test_the_startup_burst_reproduces_the_stale_lines_of_the_real_files():
 
 
 def test_the_simulated_noise_matches_the_real_rest_noise():
-    from softtwin.peterdata import load_tof_stream, peter_data_dir
+    from softtwin.peterdata import load_tof_stream, require_peter_data_dir
 
-    d = peter_data_dir()
-    if d is None:
-        pytest.skip("real PETER data not found (set SOFTTWIN_PETER_DATA)")
+    d = require_peter_data_dir()
     real = load_tof_stream(d / "tof-stream" / "2024-09-24-data.csv").tof_m[:770] * 1000  # 110 s at rest
     sim = TofModel().measure(np.full(770, real.mean() / 1000), False, rng()) * 1000
     assert sim.std() == pytest.approx(real.std(), rel=0.1)

@@ -1,7 +1,7 @@
 /**
  * The ONE place where the robot's frame meets three.js's.
  *
- * The robot (DESIGN.md, the WebSocket API) uses a right-handed world frame with Z up, +X towards
+ * The robot (docs/design.md, the WebSocket API) uses a right-handed world frame with Z up, +X towards
  * actuator 0 of module 1, lengths in millimetres. three.js and WebXR use a right-handed frame
  * with Y up, lengths in metres. The change of frame is a rotation of -90 degrees about X:
  *

@@ -30,7 +30,7 @@ struct TofSample {
 
 struct ImuSample {
   uint32_t t_ms;
-  int16_t roll_cdeg;   // DESIGN.md: n = Rx(roll) Ry(pitch) e_z
+  int16_t roll_cdeg;   // docs/design.md: n = Rx(roll) Ry(pitch) e_z
   int16_t pitch_cdeg;
   uint8_t calib;       // BNO055 system calibration 0..3
   uint8_t status;

@@ -1,4 +1,4 @@
-// BNO055 Euler angles -> the protocol's roll/pitch (DESIGN.md: n = Rx(roll) Ry(pitch) e_z).
+// BNO055 Euler angles -> the protocol's roll/pitch (docs/design.md: n = Rx(roll) Ry(pitch) e_z).
 #ifndef SOFTTWIN_IMU_MATH_H
 #define SOFTTWIN_IMU_MATH_H
 

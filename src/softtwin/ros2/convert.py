@@ -1,6 +1,6 @@
 """Robot state -> the numbers of the ROS 2 messages, without ROS (testable anywhere).
 
-Conventions (REP-103, REP-105 style, DESIGN.md):
+Conventions (REP-103, REP-105 style, docs/design.md):
 
 - metres, radians, seconds; right-handed; Z up; the robot's world frame = its base frame;
 - frame ids are ``<ns>/world``, ``<ns>/platform_<i>`` (upper platform U_i of module i, 1-based),
@@ -166,7 +166,7 @@ def matrix_from_quat(q) -> np.ndarray:
 
 
 def imu_orientation(roll_rad: float, pitch_rad: float) -> np.ndarray:
-    """Quaternion (x, y, z, w) of R = Rx(roll) Ry(pitch), yaw 0 (DESIGN.md's IMU convention).
+    """Quaternion (x, y, z, w) of R = Rx(roll) Ry(pitch), yaw 0 (docs/design.md's IMU convention).
 
     R e_z = [sin p, -sin r cos p, cos r cos p] is the reported platform normal, so this is the
     orientation of the IMU (= its platform) in the IMU's reference frame (the world for a
@@ -297,7 +297,7 @@ def pose_from_state(robot: Robot, positions_m, normals, lengths_m, tip_m) -> kin
     """Rebuild a :class:`~softtwin.kinematics.Pose` from what a ``state`` message carries.
 
     The WebSocket state gives each upper platform's position and normal; platforms do not twist
-    (DESIGN.md), so U_i's orientation is the bend without twist that takes e_z to its normal,
+    (docs/design.md), so U_i's orientation is the bend without twist that takes e_z to its normal,
     and B_{i+1} = U_i moved d_i along that normal.
 
     Parameters

@@ -58,7 +58,7 @@ class SensorEvent:
     distance_m : float [m]
         TOF reading as the sensor gives it (offset included); NaN when not ok.
     roll_rad, pitch_rad : float [rad]
-        IMU angles (DESIGN.md); NaN for a TOF event.
+        IMU angles (docs/design.md); NaN for a TOF event.
     """
 
     kind: str

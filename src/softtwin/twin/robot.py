@@ -106,7 +106,7 @@ class TofReading:
 
 @dataclass(frozen=True, slots=True)
 class ImuReading:
-    """One IMU sample: n = Rx(roll) Ry(pitch) e_z (DESIGN.md).
+    """One IMU sample: n = Rx(roll) Ry(pitch) e_z (docs/design.md).
 
     Attributes
     ----------
@@ -461,7 +461,7 @@ class SimulatedRobot:
         return pose
 
     def _chain(self, s, kx, ky, lengths) -> kin.Pose:
-        """Chain the module arcs from the base up (DESIGN.md frames)."""
+        """Chain the module arcs from the base up (docs/design.md frames)."""
         geo = self.geo
         R_rel = kin.bend_rotation(kx, ky)  # (..., M, 3, 3)
         p_rel = kin.arc_position(s, kx, ky, np.broadcast_to(self.skew, np.shape(s)))

@@ -4,7 +4,7 @@ The models take the *true* values (from the lead's kinematics) and return what t
 would report. Every random draw comes from a caller-supplied ``numpy.random.Generator``, so a
 seed fixes a run exactly.
 
-TOF (VL53L0X), fitted to ``shared/data/peter`` (see docs/twin.md, ``softtwin calibrate``):
+TOF (VL53L0X), fitted to ``data/peter`` (see docs/twin.md, ``softtwin calibrate``):
 
 - timing: about 7 Hz. Intervals between readings are ``1 / tof_rate_hz`` plus a jitter of
   standard deviation ``tof_jitter_s``. The real intervals take two values, 3.9 ms apart: three
