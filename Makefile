@@ -4,12 +4,20 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# Debian packages: tools/system-deps.sh installs the missing ones (apt-get, through sudo when
+# not root) and is a no-op when all are there. `make run` (and setup, web) checks what running
+# needs, any test-* goal everything; `make ... SYSTEM_DEPS=` skips the check.
+SYSTEM_DEPS ?= tools/system-deps.sh
+DEPS_SET := $(if $(filter test test-%,$(MAKECMDGOALS)),test,run)
 
-.PHONY: run test setup test-python test-firmware test-web web clean
+.PHONY: run test setup system-deps test-python test-firmware test-web web clean
 
-setup: $(STAMP)
+setup: system-deps $(STAMP)
 
-$(STAMP): pyproject.toml
+system-deps:
+	@$(if $(SYSTEM_DEPS),$(SYSTEM_DEPS) $(DEPS_SET),:)
+
+$(STAMP): pyproject.toml | system-deps
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev,foxglove,ros2]'
@@ -29,7 +37,7 @@ test: setup test-python test-firmware test-web
 test-python: setup
 	$(VENV)/bin/pytest
 
-test-firmware:
+test-firmware: system-deps
 	$(MAKE) -C firmware test avr
 
 test-web: setup

@@ -10,7 +10,7 @@ import pytest
 from softtwin import kinematics as kin
 from softtwin.cli import main
 
-KEYS = {"reached", "time_s", "true_error_mm", "observed_error_mm", "pulses"}
+KEYS = {"reached", "time_s", "true_error_mm", "observed_error_mm", "pulses", "mode", "reason"}
 
 
 def _target_mm(lengths_mm) -> str:
@@ -22,11 +22,12 @@ def _target_mm(lengths_mm) -> str:
 
 
 def test_move_prints_exactly_the_json_keys_and_exits_0_when_reached(capsys):
-    # the = form: X may be negative (argparse would take "-1.2,..." for an option)
+    # the = form (X may be negative here; the space-separated form is tested below)
     code = main(["move", "--sim", f"--target-mm={_target_mm([54, 50, 52, 51, 55, 53])}", "--seed", "2", "--json"])
     out = json.loads(capsys.readouterr().out)
     assert set(out) == KEYS
-    assert code == 0 and out["reached"] is True
+    assert code == 0 and out["reached"] is True and out["mode"] == "reached"
+    assert isinstance(out["reason"], str)
     assert out["true_error_mm"] <= 3.0 and out["observed_error_mm"] <= 3.0
     assert 0 < out["time_s"] < 15 and out["pulses"] > 0
 
@@ -43,12 +44,50 @@ def test_move_exits_1_when_the_target_is_unreachable(capsys):
     out = json.loads(capsys.readouterr().out)
     assert code == 1
     assert set(out) == KEYS and out["reached"] is False and out["pulses"] == 0
+    assert out["mode"] == "refused" and out["reason"]  # why it did not start
 
 
 def test_move_exits_1_on_a_time_out(capsys):
     code = main(["move", "--sim", f"--target-mm={_target_mm([58, 47, 50, 57, 49, 52])}", "--timeout-s", "0.2", "--json"])
     out = json.loads(capsys.readouterr().out)
     assert code == 1 and out["reached"] is False
+    assert out["mode"] == "timeout" and "after 0.2 s" in out["reason"]  # why it ended
+
+
+def test_a_negative_x_after_a_space_is_the_targets_value(capsys, monkeypatch):
+    """`--target-mm -5,3,108`: argparse alone reads "-5,3,108" as an option ("expected one
+    argument"); the CLI takes it as the value, as the = form."""
+    from softtwin import move
+
+    seen = []
+    real = move.SimSession.move
+
+    def spy(self, target_m, *args, **kwargs):
+        seen.append(np.array(target_m, float))
+        return real(self, target_m, *args, **kwargs)
+
+    monkeypatch.setattr(move.SimSession, "move", spy)
+    code = main(["move", "--sim", "--target-mm", "-5,3,108", "--timeout-s", "2", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert code in (0, 1) and set(out) == KEYS
+    assert len(seen) == 1 and np.allclose(seen[0], [-0.005, 0.003, 0.108])
+    # the standalone entry point (python -m softtwin.move) too, and a refusal says why
+    assert move.main(["--sim", "--target-mm", "-5,3,300", "--json"]) == 1
+    out = json.loads(capsys.readouterr().out)
+    assert np.allclose(seen[1], [-0.005, 0.003, 0.300]) and out["mode"] == "refused" and out["reason"]
+
+
+def test_only_a_value_that_starts_like_a_negative_number_is_joined():
+    from softtwin.cli import join_negative_values
+
+    opts = ("--target-mm",)
+    assert join_negative_values(["move", "--target-mm", "-5,3,108"], opts) == ["move", "--target-mm=-5,3,108"]
+    assert join_negative_values(["--target-mm", "-.5,0,100"], opts) == ["--target-mm=-.5,0,100"]
+    assert join_negative_values(["--target-mm", "5,-3,108"], opts) == ["--target-mm", "5,-3,108"]
+    assert join_negative_values(["--target-mm", "--json"], opts) == ["--target-mm", "--json"]
+    assert join_negative_values(["--target-mm"], opts) == ["--target-mm"]
+    assert join_negative_values(["--", "--target-mm", "-5"], opts) == ["--", "--target-mm", "-5"]
+    assert join_negative_values(["--seed", "-5"], opts) == ["--seed", "-5"]
 
 
 @pytest.mark.parametrize(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 import tempfile
 from pathlib import Path
@@ -39,6 +40,33 @@ def write_atomically(path, text: str) -> None:
     except BaseException:
         os.unlink(tmp)
         raise
+
+
+#: a value that starts like a negative number: "-5", "-.5", "-5,3,108" (argparse takes only
+#: "-5" and "-.5" for numbers, and reads "-5,3,108" as an unknown option)
+_NEGATIVE_VALUE = re.compile(r"-\.?\d")
+
+
+def join_negative_values(argv, options) -> list[str]:
+    """``["--target-mm", "-5,3,108"]`` -> ``["--target-mm=-5,3,108"]`` for the ``options`` that
+    take one value which may start with a minus (a negative coordinate); everything else, and
+    everything after ``--``, unchanged."""
+    options = set(options)
+    argv = list(argv)
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        a = argv[i]
+        if a == "--":
+            out.extend(argv[i:])
+            break
+        if a in options and i + 1 < len(argv) and _NEGATIVE_VALUE.match(argv[i + 1]):
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -86,13 +114,17 @@ def _register_extras() -> list:
     import importlib
 
     out = []
+    _NEGATIVE_VALUE_OPTIONS.clear()
     for name in EXTRA_COMMAND_MODULES:
         mod = importlib.import_module(name)
         out.append(mod.register)
+        _NEGATIVE_VALUE_OPTIONS.update(getattr(mod, "NEGATIVE_VALUE_OPTIONS", ()))
     return out
 
 
-#: modules that add a subcommand (each imports its heavy dependencies only when run)
+#: modules that add a subcommand (each imports its heavy dependencies only when run); one may
+#: list ``NEGATIVE_VALUE_OPTIONS``: options whose value may start with a minus (see
+#: :func:`join_negative_values`)
 EXTRA_COMMAND_MODULES = (
     "softtwin.sim",
     "softtwin.experiment",
@@ -106,6 +138,7 @@ EXTRA_COMMAND_MODULES = (
 
 
 _EXTRA_COMMANDS: list = []
+_NEGATIVE_VALUE_OPTIONS: set[str] = set()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -114,7 +147,9 @@ def main(argv: list[str] | None = None) -> int:
 
     _EXTRA_COMMANDS[:] = _register_extras()
     parser = build_parser()
-    args = parser.parse_args(argv)
+    if argv is None:
+        argv = sys.argv[1:]
+    args = parser.parse_args(join_negative_values(argv, _NEGATIVE_VALUE_OPTIONS))
     try:
         return int(args.func(args) or 0)
     except (RobotError, LogError, ValueError) as exc:

@@ -10,10 +10,13 @@ exactly as the server does it. The robot starts at rest and is observed for ``PR
 before the move starts; ``time_s`` counts from the start of the move.
 
 Prints ``{"reached": bool, "time_s": ..., "true_error_mm": ..., "observed_error_mm": ...,
-"pulses": n}`` with ``--json``, a readable line otherwise. ``true_error_mm`` is the distance
-from the twin's *true* platform position (its variable-curvature ground truth, which the
-observer does not know) to the target, when the move ends. Exit code 0 when reached, 1 when
-not, 2 on bad arguments.
+"pulses": n, "mode": ..., "reason": "..."}`` with ``--json``, a readable line otherwise.
+``true_error_mm`` is the distance from the twin's *true* platform position (its
+variable-curvature ground truth, which the observer does not know) to the target, when the
+move ends; ``mode`` is how it ended (``reached``, ``timeout``, ``failed``, ``stopped``, or
+``refused`` when it did not start) and ``reason`` why (the loop's text; "" for a plain
+reach). Exit code 0 when reached, 1 when not, 2 on bad arguments. ``--target-mm -5,3,108``
+works as written: a value that starts with a minus and a digit is taken as the option's value.
 
 :class:`SensorFeed` (telemetry -> observer, with sensor validity) and :class:`SimSession`
 (one twin, any number of moves; geometry edits applied as the server applies them,
@@ -33,7 +36,8 @@ import numpy as np
 from .control import ClosedLoop, MoveStatus, PIDLoop
 from .robot import Robot
 
-__all__ = ["TARE_S", "SensorFeed", "SimSession", "MoveResult", "parse_target_mm", "register", "run", "main"]
+__all__ = ["TARE_S", "NEGATIVE_VALUE_OPTIONS", "SensorFeed", "SimSession", "MoveResult", "parse_target_mm",
+           "register", "run", "main"]
 
 #: The twin is observed this long before a move starts [s].
 PREROLL_S = 3.0
@@ -184,6 +188,8 @@ class MoveResult:
             "true_error_mm": r(self.true_error_m * 1e3),
             "observed_error_mm": r(self.observed_error_m * 1e3),
             "pulses": int(self.pulses),
+            "mode": self.status.mode if self.status is not None else "refused",
+            "reason": self.status.reason if self.status is not None else self.start_reason,
         }
 
 
@@ -363,6 +369,12 @@ def parse_target_mm(text: str) -> np.ndarray:
     return v * 1e-3
 
 
+#: options whose value may start with a minus (a negative X): ``softtwin.cli`` joins
+#: ``--target-mm -5,3,108`` into ``--target-mm=-5,3,108`` before argparse, which would
+#: otherwise read ``-5,3,108`` as an option ("expected one argument")
+NEGATIVE_VALUE_OPTIONS = ("--target-mm",)
+
+
 def register(subparsers) -> argparse.ArgumentParser:
     """Add ``softtwin move`` to the CLI's subparsers (``set_defaults(func=run)``)."""
     p = subparsers.add_parser(
@@ -374,7 +386,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--sim", action="store_true", help="run on the digital twin (required: no real robot here)")
     p.add_argument("--robot", help="robot description (TOML; default robots/peter.toml)")
     p.add_argument("--target-mm", required=True, metavar="X,Y,Z",
-                   help="target position in the world frame [mm] (write --target-mm=-5,0,100 when X is negative)")
+                   help="target position in the world frame [mm], e.g. -5,3,108")
     p.add_argument("--platform", type=int, default=None, metavar="N",
                    help="upper platform of module N (1..M); default the tip")
     p.add_argument("--tolerance-mm", type=float, default=3.0, metavar="T", help="tolerance [mm] (default 3)")
@@ -433,11 +445,14 @@ def run(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Standalone entry point (``python -m softtwin.move``) until the lead wires ``register``."""
+    """Standalone entry point (``python -m softtwin.move``; ``softtwin move`` is the same)."""
+    from .cli import join_negative_values
+
     ap = argparse.ArgumentParser(prog="softtwin")
     sub = ap.add_subparsers(dest="command", required=True)
     register(sub)
-    args = ap.parse_args(["move", *(sys.argv[1:] if argv is None else argv)])
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = ap.parse_args(["move", *join_negative_values(argv, NEGATIVE_VALUE_OPTIONS)])
     return args.func(args)
 
 

@@ -100,6 +100,7 @@ def test_the_watchdog_closes_the_valves_after_300_ms_of_host_silence(twin):
     host = Host(twin.path)
     try:
         host.hello()
+        sent = time.monotonic()  # the twin's clock (RealClock); the INF cannot arrive before this
         host.send(p.InfFrame, 1, 0, 2000)
         frames = host.read(0.7)
         sta = [f for f in frames if isinstance(f, p.StaFrame)]
@@ -108,7 +109,17 @@ def test_the_watchdog_closes_the_valves_after_300_ms_of_host_silence(twin):
         assert 280 <= first_closed.t_ms - first_open.t_ms <= 400  # (a loaded machine: late ticks)
         assert first_closed.faults & p.Fault.WATCHDOG
         opened, closed = [e.t_s for e in twin.sim.valve_log if e.actuator == 0][:2]
-        assert 0.299 <= closed - opened <= 0.4  # 300 ms after the INF (its last frame)
+        # Not early: 300 ms after the INF (the host's last frame), less the 1 ms of the
+        # firmware's millisecond clock, which truncates the tick that received it. Measured
+        # from the send, not from the logged opening: the watchdog counts from the tick's clock
+        # reading, the log reads the clock again after the frame is parsed, and a loaded 2-core
+        # machine can take the CPU or the GIL from the twin's thread in between (a fresh
+        # machine logged 298.998 ms from the opening). The send precedes that tick, so this
+        # bound needs no scheduling slack (a slow delivery only makes it more lenient, and
+        # the STA check above catches a grossly early watchdog); 1 us is float rounding.
+        assert closed - sent >= 0.300 - 0.001 - 1e-6
+        # Not late: at most 100 ms past 300 ms after the opening (a loaded machine: late ticks)
+        assert closed - opened <= 0.4
     finally:
         host.close()
 
