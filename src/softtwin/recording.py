@@ -360,6 +360,10 @@ class Recorder:
         that much).
     batch_period_s : float [s]
         How often queued messages go to the writer process.
+    max_bytes : int, optional
+        The recording stops (:attr:`stopped` says why, one log line) once its file is this large,
+        or once its disk has less than ``min_free_bytes`` free; None: no size cap.
+    min_free_bytes : int
 
     Examples
     --------
@@ -370,7 +374,8 @@ class Recorder:
 
     def __init__(self, path: str | Path, metadata: dict[str, str] | None = None,
                  queue_size: int = 20000, flush_period_s: float = 2.0,
-                 batch_period_s: float = 0.05) -> None:
+                 batch_period_s: float = 0.05, max_bytes: int | None = None,
+                 min_free_bytes: int = 512 * 1024 * 1024) -> None:
         import os
         import subprocess
         import sys
@@ -380,6 +385,11 @@ class Recorder:
         self.queue_size = int(queue_size)
         self.batch_period_s = float(batch_period_s)
         self.dropped = 0
+        self.max_bytes = max_bytes
+        self.min_free_bytes = int(min_free_bytes)
+        #: Why the recording stopped before :meth:`close` (None: it records)
+        self.stopped: str | None = None
+        self._checked_t = 0.0
         self._buf: list = []
         self._lock = threading.Lock()
         self._wall0_ns = time.time_ns()
@@ -419,7 +429,7 @@ class Recorder:
         """
         if topic not in TOPICS:
             raise ValueError(f"Recorder.write: unknown topic {topic!r} (known: {', '.join(TOPICS)})")
-        if self._closed or self._failed:
+        if self._closed or self._failed or self.stopped is not None:
             return False
         item = (topic, obj, self.now_ns() if t_ns is None else int(t_ns))
         with self._lock:
@@ -453,6 +463,31 @@ class Recorder:
             log.warning("recording %s: %d messages dropped (disk too slow)", self.path, self.dropped)
 
     # --- feeder thread ---------------------------------------------------------------------
+    #: How often the file's size and the disk's free space are looked at [s].
+    CHECK_PERIOD_S = 1.0
+
+    def _check_room(self) -> None:
+        """Feeder thread: stop recording at the size cap or when the disk is nearly full."""
+        import shutil
+
+        now = time.monotonic()
+        if now - self._checked_t < self.CHECK_PERIOD_S:
+            return
+        self._checked_t = now
+        try:
+            size = self.path.stat().st_size if self.path.exists() else 0
+            free = shutil.disk_usage(self.path.parent).free
+        except OSError:
+            return
+        if self.max_bytes is not None and size >= self.max_bytes:
+            self.stopped = f"the recording reached its size cap ({self.max_bytes / 1e6:g} MB)"
+        elif free < self.min_free_bytes:
+            self.stopped = f"the disk has {free / 1e6:.0f} MB free (less than {self.min_free_bytes / 1e6:.0f} MB)"
+        if self.stopped is not None:
+            with self._lock:
+                self._buf.clear()
+            log.error("recording %s stopped: %s; the session goes on unrecorded", self.path, self.stopped)
+
     def _feed(self) -> None:
         import pickle
         import struct
@@ -465,7 +500,9 @@ class Recorder:
                 with self._lock:
                     batch, self._buf = self._buf, []
                     closing = self._closed
-                if batch and not self._failed:
+                if batch and not self._failed and self.stopped is None:
+                    self._check_room()
+                if batch and not self._failed and self.stopped is None:
                     data = pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL)
                     try:
                         pipe.write(struct.pack("<I", len(data)) + data)

@@ -162,12 +162,35 @@ class Robot:
         return robot_from_dict(data, self.source)
 
 
-def _number(value: Any, where: str) -> float:
+#: Sane ranges [mm] of a module's geometric values: a description outside them is a typo or an
+#: attack, never a soft robot (and 1e-300 or 1e299 would give NaN poses downstream).
+SANE_MM: dict[str, tuple[float, float]] = {
+    "radius_mm": (1.0, 1000.0),
+    "platform_height_mm": (0.0, 1000.0),
+    "length_min_mm": (1.0, 2000.0),
+    "length_max_mm": (1.0, 2000.0),
+    "tof_offset_mm": (-1000.0, 1000.0),
+    "tool_offset_mm": (-2000.0, 2000.0),
+}
+
+
+def _sane(v: float, where: str, sane: tuple[float, float]) -> None:
+    if not sane[0] <= v <= sane[1]:
+        raise RobotError(f"{where}: {v:g} mm is outside the sane range {sane[0]:g}..{sane[1]:g} mm")
+
+
+def _number(value: Any, where: str, sane: tuple[float, float] | None = None) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise RobotError(f"{where}: must be a number, got {type(value).__name__} {value!r}")
-    if not math.isfinite(value):
+        raise RobotError(f"{where}: must be a number, got {type(value).__name__} {str(value)[:40]}")
+    try:
+        v = float(value)
+    except OverflowError:
+        raise RobotError(f"{where}: must be finite, got an integer of {len(str(value))} digits") from None
+    if not math.isfinite(v):
         raise RobotError(f"{where}: must be finite, got {value!r}")
-    return float(value)
+    if sane is not None:
+        _sane(v, where, sane)
+    return v
 
 
 def _module_from_dict(table: Any, source: str, index: int) -> Module:
@@ -200,6 +223,9 @@ def _module_from_dict(table: Any, source: str, index: int) -> Module:
         raise RobotError(f"{where}.length_min_mm: must be > 0, got {lmin}")
     if lmax <= lmin:
         raise RobotError(f"{where}.length_max_mm: must be greater than length_min_mm ({lmin}), got {lmax}")
+    for key, v in (("radius_mm", radius), ("platform_height_mm", height), ("length_min_mm", lmin),
+                   ("length_max_mm", lmax), ("tof_offset_mm", offset)):
+        _sane(v, f"{where}.{key}", SANE_MM[key])
     frame = table.get("imu_frame", "world")
     if frame not in IMU_FRAMES:
         raise RobotError(f"{where}.imu_frame: must be one of {IMU_FRAMES}, got {frame!r}")
@@ -229,7 +255,7 @@ def robot_from_dict(data: Mapping[str, Any], source: str = "<robot>") -> Robot:
     name = data.get("name")
     if not isinstance(name, str) or not name.strip():
         raise RobotError(f"{source}: name: must be a non-empty string, got {name!r}")
-    tool = _number(data.get("tool_offset_mm", 0.0), f"{source}: tool_offset_mm")
+    tool = _number(data.get("tool_offset_mm", 0.0), f"{source}: tool_offset_mm", SANE_MM["tool_offset_mm"])
     modules = data.get("modules")
     if not isinstance(modules, list) or not modules:
         raise RobotError(f"{source}: modules: at least one [[modules]] table is required")

@@ -49,6 +49,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--baud", type=int, default=115200, help="baud rate (default 115200)")
     p.add_argument("--legacy", action="store_true", help="the original PETER firmware (no checksums, no ACKs)")
     p.add_argument("--robot", metavar="FILE", help="robot description TOML (default robots/peter.toml)")
+    p.add_argument("--limits", metavar="FILE",
+                   help="robot description TOML whose modules' length_min_mm..length_max_mm are the hard "
+                   "limits no client edit can widen (default: the --robot description)")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; "
                    "0.0.0.0 for the LAN: then use TLS for WebXR)")
     p.add_argument("--port", type=int, default=8080, help="TCP port (default 8080; 0 = any free port)")
@@ -67,11 +70,17 @@ def register(subparsers) -> argparse.ArgumentParser:
     rec.add_argument("--record", metavar="DIR", default="recordings",
                      help="folder of the session recordings (MCAP; default ./recordings)")
     rec.add_argument("--no-record", action="store_true", help="do not record the session")
+    p.add_argument("--record-max-mb", type=float, default=4096.0, metavar="MB",
+                   help="a recording stops (log line, state flag) at this size (default 4096 MB), or "
+                   "when its disk has less than 512 MB free")
     p.add_argument("--state-rate", type=float, default=30.0, metavar="HZ",
                    help="state messages per second, 20..100 (default 30)")
     p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
                    help="also accept WebSockets from this browser origin (e.g. a vite dev server "
                    "http://localhost:5173); repeatable")
+    p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                   help="also accept requests whose Host header names this host (a DNS name of this "
+                   "machine; its addresses, localhost and its hostname are accepted anyway); repeatable")
     p.add_argument("--foxglove", type=int, metavar="PORT",
                    help="also serve a live Foxglove view (Foxglove WebSocket protocol) on this port "
                    "(needs foxglove-sdk; layout: docs/foxglove-layout.json)")
@@ -91,12 +100,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class OneLineFormatter(logging.Formatter):
+    """One log record, one line: control characters in the message (a client-chosen name with a
+    newline would forge a line) are escaped; a traceback keeps its lines, indented."""
+
+    def formatMessage(self, record: logging.LogRecord) -> str:
+        return super().formatMessage(record).translate(_ESCAPES)
+
+
+_ESCAPES = {c: f"\\x{c:02x}" for c in range(32)} | {0x7F: "\\x7f"}
+
+
 def _setup_logging(level: str) -> None:
     root = logging.getLogger()
     if not root.handlers:
-        logging.basicConfig(level=getattr(logging, level),
-                            format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
-                            stream=sys.stderr)
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(OneLineFormatter("%(asctime)s %(levelname)-7s %(name)s: %(message)s"))
+        logging.basicConfig(level=getattr(logging, level), handlers=[handler])
     else:
         root.setLevel(getattr(logging, level))
     logging.getLogger("websockets").setLevel(logging.WARNING)
@@ -165,12 +185,14 @@ async def serve_async(args, ready=None, config_overrides: dict | None = None) ->
     if args.legacy and args.serial is None:
         raise ValueError("--legacy needs --serial PORT (the twin speaks protocol v1)")
     robot = load_robot(args.robot or default_robot_path())
+    envelope = load_robot(args.limits) if args.limits else robot
     token = args.token or secrets.token_urlsafe(24)
     from .move import TARE_S as SIM_TARE_S
 
     tare_s = args.tare_s if args.tare_s is not None else (SIM_TARE_S if args.serial is None else 0.0)
     config = ServerConfig(token=token, state_rate_hz=args.state_rate, observer=args.observer, tare_s=tare_s,
-                          allowed_origins=tuple(args.allow_origin), **(config_overrides or {}))
+                          allowed_origins=tuple(args.allow_origin), allowed_hosts=tuple(args.allow_host),
+                          **(config_overrides or {}))
     ssl_ctx = _ssl_context(args)
     twin = None
     if args.serial is None:
@@ -188,10 +210,11 @@ async def serve_async(args, ready=None, config_overrides: dict | None = None) ->
 
         path = recording_path(args.record)
         recorder = Recorder(path, metadata={"robot": robot.name, "source": "sim" if twin else port_url,
-                                            "observer": args.observer})
+                                            "observer": args.observer},
+                            max_bytes=int(args.record_max_mb * 1e6))
         log.info("recording to %s", path)
     service = RobotService(robot, None, config, recorder=recorder,
-                           truth=twin.truth if twin is not None else None)
+                           truth=twin.truth if twin is not None else None, envelope=envelope)
     if args.legacy:
         from .legacy import LegacyLink
 

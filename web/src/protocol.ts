@@ -44,10 +44,11 @@ export interface StateMsg {
   type: 'state'; seq: number; t_s: number; link: 'connecting' | 'ready' | 'unknown'; mode: Mode; valid: boolean;
   tip_mm: Vec3 | null; platforms: PlatformState[]; lengths_mm: (number | null)[]; sensors: SensorState[];
   valves?: string; faults?: string[]; target: Target | null; error_mm: number | null; observer: string;
+  recording?: 'on' | 'off' | 'stopped';
   lease: { holder?: string | null; you?: boolean };
 }
 export type EventKind = 'move_started' | 'reached' | 'timeout' | 'stopped' | 'operator_lost' | 'estop' | 'reset'
-  | 'link_lost' | 'link_ready' | 'geometry' | 'observer' | 'sensor_invalid';
+  | 'link_lost' | 'link_ready' | 'geometry' | 'observer' | 'sensor_invalid' | 'recording_stopped';
 export interface EventMsg { type: 'event'; kind: EventKind; message: string; data?: Record<string, unknown> }
 export interface LeaseState { type: 'lease_state'; holder: string | null; you: boolean }
 export type ErrorCode = 'bad_json' | 'bad_message' | 'unknown_type' | 'unauthorized' | 'forbidden' | 'lease_held'

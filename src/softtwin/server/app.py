@@ -8,6 +8,11 @@
   ``websockets`` size limit), floods with 1008.
 - Any other ``GET``: the web client's static files from ``softtwin/web_dist`` (built by vite),
   or a placeholder page when it is not built. Paths never leave that folder.
+- Every request's ``Host`` must name this server (DNS rebinding): the address the client
+  connected to, ``localhost`` on a loopback address, this machine's host names, or a name given
+  with ``--allow-host``; and the server's port. Else HTTP 421. A malformed request (two
+  ``Origin`` headers, a port out of range, a path the file system refuses) gets HTTP 400.
+- Failed hellos are throttled per peer address (:class:`AuthThrottle`).
 
 No per-message compression (it costs latency and CPU, and states are small).
 """
@@ -17,9 +22,12 @@ from __future__ import annotations
 import asyncio
 import email.utils
 import http
+import ipaddress
 import logging
+import math
 import mimetypes
 import socket
+import time
 from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
@@ -87,6 +95,79 @@ def _norm_netloc(netloc: str, scheme: str) -> str:
     return f"{host}:{port}"
 
 
+class AuthThrottle:
+    """Slow down repeated failed hellos from one peer address.
+
+    Each failure adds 1 to the peer's score, which decays with ``tau_s``; from ``free`` failures
+    on, a hello from that peer waits ``base_s * 2 ** (score - free)`` (at most ``max_s``) before
+    its token is looked at, one hello of that peer at a time. 750 guesses take hours instead of
+    a second; a user who mistypes a few times is not slowed.
+
+    Parameters
+    ----------
+    free : float
+    base_s, max_s, tau_s : float [s]
+    """
+
+    def __init__(self, free: float = 5.0, base_s: float = 0.05, max_s: float = 2.0,
+                 tau_s: float = 60.0) -> None:
+        self.free, self.base_s, self.max_s, self.tau_s = free, base_s, max_s, tau_s
+        self._score: dict[str, tuple[float, float]] = {}
+        self._locks: dict[str, asyncio.Lock] = {}
+
+    def score(self, peer: str, now: float | None = None) -> float:
+        now = time.monotonic() if now is None else now
+        v, t = self._score.get(peer, (0.0, now))
+        return v * math.exp(-(now - t) / self.tau_s)
+
+    def delay_s(self, peer: str) -> float:
+        """How long a hello from ``peer`` waits now [s]."""
+        k = self.score(peer)
+        if k < self.free:
+            return 0.0
+        return min(self.max_s, self.base_s * 2.0 ** (k - self.free))
+
+    def lock(self, peer: str) -> asyncio.Lock:
+        """One hello of a penalised peer at a time."""
+        if len(self._locks) > 4096:
+            self._locks = {p: lk for p, lk in self._locks.items() if lk.locked()}
+        return self._locks.setdefault(peer, asyncio.Lock())
+
+    def failed(self, peer: str) -> None:
+        now = time.monotonic()
+        if len(self._score) > 4096:  # forget the peers that have calmed down
+            self._score = {p: (self.score(p, now), now) for p in self._score if self.score(p, now) >= 1.0}
+        self._score[peer] = (self.score(peer, now) + 1.0, now)
+
+    def succeeded(self, peer: str) -> None:
+        self._score.pop(peer, None)
+
+
+class BadRequest(ValueError):
+    """A request this server will not parse (HTTP 400)."""
+
+
+def _one_header(headers, name: str) -> str | None:
+    """The value of a header sent at most once (BadRequest when sent twice)."""
+    values = headers.get_all(name)
+    if len(values) > 1:
+        raise BadRequest(f"{name} header sent {len(values)} times")
+    return values[0] if values else None
+
+
+def _split_host(netloc: str, scheme: str) -> tuple[str, int]:
+    """(host in lower case, port) of a Host header or an origin's netloc (BadRequest if malformed)."""
+    try:
+        u = urlsplit(f"//{netloc}")
+        port = u.port or _default_port(scheme)
+    except ValueError as exc:
+        raise BadRequest(f"malformed host {netloc[:80]!r}: {exc}") from None
+    host = (u.hostname or "").lower()
+    if not host:
+        raise BadRequest(f"malformed host {netloc[:80]!r}")
+    return host, port
+
+
 class WebApp:
     """The server's network side: static files and ``/ws``.
 
@@ -113,6 +194,8 @@ class WebApp:
         self.server = None
         self.refused_origin = 0
         self.refused_auth = 0
+        self.refused_host = 0
+        self.throttle = AuthThrottle()
         self._files: dict[Path, tuple] = {}
 
     @property
@@ -165,20 +248,81 @@ class WebApp:
             return False
         return _norm_netloc(u.netloc, u.scheme) == _norm_netloc(host_header, self.scheme)
 
+    def host_names(self, local_ip: str | None) -> set[str]:
+        """The names a ``Host`` header may give for a connection to ``local_ip``."""
+        names = {h.lower() for h in self.service.config.allowed_hosts}
+        for origin in self.service.config.allowed_origins:  # a dev server proxying to us
+            host = urlsplit(origin).hostname
+            if host:
+                names.add(host.lower())
+        if self.host not in ("", "0.0.0.0", "::"):
+            names.add(self.host.lower())
+        if local_ip:
+            names.add(local_ip.lower())
+            try:
+                loopback = ipaddress.ip_address(local_ip).is_loopback
+            except ValueError:
+                loopback = False
+            if loopback:
+                names.update(("localhost", "127.0.0.1", "::1"))
+            else:
+                names.update(n.lower() for n in (socket.gethostname(), socket.getfqdn()) if n)
+        return names
+
+    def _host_ok(self, connection: ServerConnection, host_header: str | None) -> bool:
+        if host_header is None:
+            return False
+        host, port = _split_host(host_header, self.scheme)
+        try:
+            local_ip = connection.local_address[0]
+        except Exception:
+            local_ip = None
+        allowed_ports = {self.port} | {urlsplit(o).port or _default_port(urlsplit(o).scheme)
+                                       for o in self.service.config.allowed_origins if urlsplit(o).scheme}
+        return port in allowed_ports and host in self.host_names(local_ip)
+
     def _process_request(self, connection: ServerConnection, request) -> Response | None:
+        try:
+            return self._route(connection, request)
+        except BadRequest as exc:
+            log.warning("bad request from %s: %s", _peer(connection), exc)
+            return _response(400, f"bad request: {exc}\n".encode(), "text/plain; charset=utf-8")
+        except Exception:  # never a 500 with a traceback for a client's bytes
+            log.exception("request %r", request.path[:200])
+            return _response(400, b"bad request\n", "text/plain; charset=utf-8")
+
+    def _route(self, connection: ServerConnection, request) -> Response | None:
+        host = _one_header(request.headers, "Host")
+        if not self._host_ok(connection, host):
+            self.refused_host += 1
+            log.warning("refused a request for host %r from %s (not a name of this server; "
+                        "--allow-host NAME adds one)", host, _peer(connection))
+            return _response(421, b"this server does not serve that host\n", "text/plain; charset=utf-8")
         path = request.path.split("?", 1)[0]
         if path == "/ws":
-            origin = request.headers.get("Origin")
-            if origin is not None and not self._origin_ok(origin, request.headers.get("Host")):
+            origin = _one_header(request.headers, "Origin")
+            if origin is not None:
+                u = urlsplit(origin)
+                if u.netloc:
+                    _split_host(u.netloc, u.scheme or self.scheme)  # a malformed port: 400
+            if origin is not None and not self._origin_ok(origin, host):
                 self.refused_origin += 1
-                log.warning("refused a WebSocket from origin %r (this server is %s://%s)",
-                            origin, self.scheme, request.headers.get("Host"))
+                log.warning("refused a WebSocket from origin %r (this server is %s://%r)",
+                            origin, self.scheme, host)
                 return _response(403, b"foreign origin refused\n", "text/plain; charset=utf-8")
             return None
         return self._static(path)
 
     def _static(self, path: str) -> Response:
+        try:
+            return self._static_file(path)
+        except (OSError, ValueError) as exc:  # a name too long, a path the file system refuses
+            raise BadRequest(f"path {path[:80]!r}...: {type(exc).__name__}") from None
+
+    def _static_file(self, path: str) -> Response:
         rel = unquote(path).lstrip("/")
+        if len(rel) > 4096 or any(len(part.encode("utf-8", "replace")) > 255 for part in rel.split("/")):
+            raise BadRequest("path too long (a name over 255 bytes, or over 4096 in all)")
         if rel in ("", "index.html") and not (self.root / "index.html").is_file():
             return _response(200, PLACEHOLDER_HTML.encode(), "text/html; charset=utf-8",
                              [("Cache-Control", "no-cache")])
@@ -253,9 +397,18 @@ class WebApp:
         except MessageError as e:
             await self._refuse(ws, e.message if e.code == "unauthorized" else f"hello: {e.message}")
             return
-        if not svc.check_token(msg.get("token")):
+        peer = _peer_ip(ws)
+        if self.throttle.delay_s(peer) > 0:
+            async with self.throttle.lock(peer):  # one guess at a time, each after its delay
+                await asyncio.sleep(self.throttle.delay_s(peer))
+                ok = svc.check_token(msg.get("token"))
+        else:
+            ok = svc.check_token(msg.get("token"))
+        if not ok:
+            self.throttle.failed(peer)
             await self._refuse(ws, "wrong token")
             return
+        self.throttle.succeeded(peer)
         client = svc.add_client(ws, msg)
         try:
             async for text in ws:
@@ -271,6 +424,13 @@ class WebApp:
             svc.remove_client(client)
             if client.task is not None:
                 client.task.cancel()
+
+
+def _peer_ip(ws) -> str:
+    try:
+        return str(ws.remote_address[0])
+    except Exception:
+        return "?"
 
 
 def _peer(ws) -> str:

@@ -28,7 +28,6 @@ import concurrent.futures
 import dataclasses
 import gc
 import hmac
-import json
 import logging
 import math
 import time
@@ -45,7 +44,7 @@ from ..observers import DEFAULT_OBSERVER, OBSERVERS, make_observer
 from ..protocol import Fault
 from ..robot import Robot, RobotError, robot_from_dict
 from .safety import GuardedDevice, LoopWatchdog
-from .session import Client, Lease, new_session_id, text_frame
+from .session import Client, Lease, TokenBucket, new_session_id, text_frame
 from .validate import OPERATOR_TYPES, MessageError, parse_json, validate_client_message
 
 __all__ = ["ServerConfig", "RobotService", "LatencyLog", "PROTOCOL"]
@@ -98,6 +97,9 @@ class ServerConfig:
         Reachable positions per platform in the ``robot`` message (0: none).
     allowed_origins : tuple of str
         Extra browser origins allowed besides the server's own (development servers).
+    allowed_hosts : tuple of str
+        Extra names a request's ``Host`` header may give (besides the address connected to,
+        ``localhost`` on loopback and this machine's host names).
     """
 
     token: str
@@ -117,6 +119,7 @@ class ServerConfig:
     tare_s: float = 0.0
     workspace_samples: int = 64
     allowed_origins: tuple = ()
+    allowed_hosts: tuple = ()
 
     def __post_init__(self) -> None:
         if not 20.0 <= self.state_rate_hz <= 100.0:
@@ -205,6 +208,36 @@ class _GcTrigger:
 def _r(values, digits: int = 3) -> list:
     """Rounded Python floats (None for NaN) of an array in mm (or any unit)."""
     return [round(v, digits) if math.isfinite(v) else None for v in np.asarray(values, float).tolist()]
+
+
+def printable(text: str) -> str:
+    """``text`` with every non-printable character escaped (``\\n``, ``\\x1b``): a name a
+    client chose cannot forge a log line or a terminal escape."""
+    if text.isprintable():
+        return text
+    return "".join(ch if ch.isprintable() else ascii(ch)[1:-1] for ch in text)
+
+
+def _dumps(msg: dict) -> str:
+    """A message as compact JSON text; never a NaN or Infinity literal (non-finite -> null)."""
+    return orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY).decode()
+
+
+def check_within_envelope(robot: Robot, envelope: Robot, source: str) -> None:
+    """RobotError unless every module of ``robot`` keeps within ``envelope``'s length limits
+    (same modules and actuator counts; ``length_min_mm`` not below, ``length_max_mm`` not above)."""
+    if robot.actuator_counts != envelope.actuator_counts:
+        raise RobotError(f"{source}: modules: the robot's hard limits (from {envelope.source}) are for "
+                         f"{envelope.n_modules} modules with {','.join(map(str, envelope.actuator_counts))} "
+                         f"actuators; the description has {robot.n_modules} with "
+                         f"{','.join(map(str, robot.actuator_counts))}")
+    for i, (m, e) in enumerate(zip(robot.modules, envelope.modules)):
+        for key, v, lim, past in (("length_max_mm", m.length_max, e.length_max, m.length_max > e.length_max + 1e-9),
+                                  ("length_min_mm", m.length_min, e.length_min, m.length_min < e.length_min - 1e-9)):
+            if past:
+                raise RobotError(f"{source}: modules[{i}].{key}: {v / MM:g} mm is past this robot's hard "
+                                 f"limit of {lim / MM:g} mm (from {envelope.source}; change it there and "
+                                 "restart the server)")
 
 
 def _fault_names(flags: int) -> list[str]:
@@ -296,11 +329,14 @@ class RobotService:
         The twin's ground truth now (``--sim``): recorded under ``/truth``.
     controller_factory : callable (robot, device, info) -> ClosedLoop, optional
         Default :class:`softtwin.control.ClosedLoop` with the firmware's limits.
+    envelope : softtwin.robot.Robot, optional
+        The hard limits no client edit can widen: each module's ``length_min_mm`` ..
+        ``length_max_mm`` (default: ``robot``, the description the server started with).
     """
 
     def __init__(self, robot: Robot, link: Any = None, config: ServerConfig | None = None, *,
                  recorder: Any = None, truth: Callable[[], Any] | None = None,
-                 controller_factory: Callable | None = None) -> None:
+                 controller_factory: Callable | None = None, envelope: Robot | None = None) -> None:
         if config is None:
             import secrets
 
@@ -313,6 +349,8 @@ class RobotService:
         self.loop: asyncio.AbstractEventLoop | None = None
         self.latency = LatencyLog()
         # robot & models
+        self.envelope = envelope if envelope is not None else robot
+        check_within_envelope(robot, self.envelope, robot.source)
         self.robot = robot
         self.revision = 0
         self.geo = kin.Geometry.of(robot)
@@ -353,10 +391,16 @@ class RobotService:
         # modes
         self.mode = "idle"
         self.estop_latched = False
+        self._estop_busy = False  # an ESTOP is on its way to the firmware
+        self._estop_sent_t = -math.inf
+        self._estop_echo_t = -math.inf
+        self._estop_repeats = 0
         self._aborted_by_link = False
         self.move: _Move | None = None
         self._move_gen = 0
         self._move_req = 0  # move requests so far: one waiting for the command lock runs only if still the latest
+        self._starting: int | None = None  # the generation of a move whose loop is starting now
+        self._settle_until = -math.inf  # moves wait for the sensors until then (after an e-stop)
         self._control_busy = False
         self._control_pending = False
         self.target: _Target | None = None
@@ -385,6 +429,7 @@ class RobotService:
         self._hb_timer: asyncio.TimerHandle | None = None
         self._cmd_lock: asyncio.Lock | None = None
         self._closing = False
+        self._told_recording_stopped = False
         #: callables ``(service, estimate)`` run on the loop after each telemetry burst's state
         #: went out (live views: ``--foxglove``); keep them short, exceptions are logged
         self.estimate_listeners: list[Callable[[Any, Any], None]] = []
@@ -860,7 +905,15 @@ class RobotService:
             "tip_mm": tip, "platforms": platforms, "lengths_mm": lengths, "sensors": sensors,
             "valves": self.valves if self.link_state == READY else "-" * self.robot.n_actuators,
             "faults": faults, "target": target, "error_mm": error, "observer": self.observer_name,
+            "recording": self.recording_api,
         }
+
+    @property
+    def recording_api(self) -> str:
+        """``on``, ``off`` (not asked for) or ``stopped`` (its size cap or a full disk)."""
+        if self.recorder is None:
+            return "off"
+        return "stopped" if getattr(self.recorder, "stopped", None) else "on"
 
     @property
     def mode_api(self) -> str:
@@ -936,6 +989,11 @@ class RobotService:
                     c.drop(f"its socket took nothing for {c.send_timeout_s:g} s")
             if self.link is not None and hasattr(self.link, "telemetry"):
                 self.link.telemetry.drain()  # the callback already has them
+            why = getattr(self.recorder, "stopped", None) if self.recorder is not None else None
+            if why and not self._told_recording_stopped:
+                self._told_recording_stopped = True
+                self._event("recording_stopped", f"recording stopped: {why}; the session goes on unrecorded")
+                self._push_state()
             self.watchdog.armed = self.move is not None
 
     def _on_stall(self, gap: float) -> None:
@@ -1038,7 +1096,7 @@ class RobotService:
         session = new_session_id()
         while session in self.clients:
             session = new_session_id()
-        name = hello.get("client") or f"client-{session}"
+        name = printable(hello.get("client") or f"client-{session}")
         c = Client(ws, session, name, rate_per_s=self.config.max_messages_per_s,
                    send_queue_max=self.config.send_queue_max, send_timeout_s=self.config.send_timeout_s,
                    on_sent=self.latency.sent)
@@ -1053,7 +1111,7 @@ class RobotService:
         self._record("/commands", {"source": "client", "session": session, "type": "hello",
                                    "message": {"role": hello["role"], "client": name}, "t_s": self.now_s()})
         cfg = self.config
-        c.enqueue(json.dumps({
+        c.enqueue(_dumps({
             "type": "welcome", "protocol": PROTOCOL, "server": f"softtwin {__version__}",
             "session": session, "role": role, "observers": list(OBSERVERS),
             "observer": self.observer_name, "heartbeat_timeout_ms": cfg.heartbeat_timeout_s * 1e3,
@@ -1075,30 +1133,29 @@ class RobotService:
         log.info("client %s (%s) disconnected%s", c.session, c.name,
                  f" ({c.dropped_reason})" if c.dropped_reason else "")
         if self.lease.holder == c.session:
-            if self.move is not None:
-                self._end_move("stopped", "operator_lost",
-                               "the operator disconnected: move stopped, valves closed")
+            self._abandon_moves("the operator disconnected: move stopped, valves closed")
             self._set_holder(None)
 
     def _robot_message(self) -> str:
         msg = {"type": "robot", "robot": self.robot.to_dict(), "revision": self.revision}
         if self._workspace is not None:
             msg["workspace_mm"] = self._workspace
-        return json.dumps(msg, separators=(",", ":"))
+        return _dumps(msg)
 
-    def _compute_workspace(self):
+    def _compute_workspace(self, geo: kin.Geometry | None = None):
+        """Reachable upper-platform positions, (M, n, 3) [mm] rounded to 0.1 (None: none asked)."""
         n = self.config.workspace_samples
         if n <= 0:
             return None
+        geo = geo or self.geo
         rng = np.random.default_rng(0)
-        lo, hi = self.geo.flat_limits()
+        lo, hi = geo.flat_limits()
         L = lo + (hi - lo) * rng.uniform(0.0, 1.0, (n, lo.size))
-        pose = kin.fk_lengths(self.geo, L)
-        P = np.round(pose.p_upper * 1e3, 1)  # (n, M, 3)
-        return [P[:, i, :].tolist() for i in range(self.geo.n_modules)]
+        pose = kin.fk_lengths(geo, L)
+        return np.ascontiguousarray(np.round(pose.p_upper * 1e3, 1).transpose(1, 0, 2))  # (M, n, 3)
 
     def _lease_message(self, session: str) -> str:
-        return json.dumps({"type": "lease_state", "holder": self.lease.holder,
+        return _dumps({"type": "lease_state", "holder": self.lease.holder,
                            "you": self.lease.holder == session})
 
     def _broadcast_lease(self) -> None:
@@ -1114,7 +1171,7 @@ class RobotService:
             self._broadcast_lease()
 
     def _broadcast(self, msg: dict) -> None:
-        text = json.dumps(msg, separators=(",", ":"))
+        text = _dumps(msg)
         for c in list(self.clients.values()):
             c.enqueue(text)
 
@@ -1131,7 +1188,7 @@ class RobotService:
         msg = {"type": "error", "code": code, "message": message}
         if ref:
             msg["ref"] = ref
-        c.enqueue(json.dumps(msg))
+        c.enqueue(_dumps(msg))
 
     # ================================================================== messages
     def handle_text(self, c: Client, text: str | bytes) -> str | None:
@@ -1144,7 +1201,7 @@ class RobotService:
         """
         now = time.monotonic()
         c.last_rx = now
-        if self.lease.holder == c.session and self.move is not None:
+        if self.move is not None and self.move.session == c.session:
             self._arm_heartbeat()
         if isinstance(text, (bytes, bytearray, memoryview)):
             self._error(c, "bad_message", "binary messages are not accepted: send JSON text", None)
@@ -1155,7 +1212,7 @@ class RobotService:
         except MessageError as e:
             if not self._rate_ok(c, now, None):
                 return "flood" if c.flood.score > 2 * self.config.max_messages_per_s else None
-            self._error(c, e.code, e.message, e.ref)
+            self._refused(c, now, e, len(text))
             return None
         if mtype == "estop":  # never rate limited
             c.bucket.take(now)
@@ -1166,11 +1223,34 @@ class RobotService:
         try:
             self._dispatch(c, mtype, msg)
         except MessageError as e:
-            self._error(c, e.code, e.message, e.ref or mtype)
+            e.ref = e.ref or mtype
+            self._refused(c, now, e, len(text))
         except Exception as exc:  # a bug must not drop the connection or the server
             log.exception("handling %s", mtype)
             self._error(c, "bad_message", f"internal error handling {mtype}: {exc}", mtype)
         return None
+
+    #: Refused messages recorded per client: a bucket of this rate [1/s] and burst; the rest
+    #: are counted in the next one recorded (a refused message is never recorded whole).
+    REFUSALS_RECORDED_PER_S = 2.0
+    REFUSALS_RECORDED_BURST = 20
+    REFUSAL_TEXT_MAX = 300
+
+    def _refused(self, c: Client, now: float, e: MessageError, size: int) -> None:
+        """Answer a refused message, and record a bounded summary of it."""
+        self._error(c, e.code, e.message, e.ref)
+        if self.recorder is None:
+            return
+        if c.refusal_bucket is None:
+            c.refusal_bucket = TokenBucket(self.REFUSALS_RECORDED_PER_S, self.REFUSALS_RECORDED_BURST)
+        if not c.refusal_bucket.take(now):
+            c.refusals_unrecorded += 1
+            return
+        self._record("/commands", {"source": "client", "session": c.session, "type": e.ref or "?",
+                                   "refused": e.code, "reason": e.message[:self.REFUSAL_TEXT_MAX],
+                                   "bytes": size, "unrecorded_before": c.refusals_unrecorded,
+                                   "t_s": self.now_s()})
+        c.refusals_unrecorded = 0
 
     def _rate_ok(self, c: Client, now: float, mtype: str | None) -> bool:
         if c.bucket.take(now):
@@ -1197,7 +1277,7 @@ class RobotService:
             out = {"type": "pong", "t_s": round(self.now_s(), 4)}
             if "id" in msg:
                 out["id"] = msg["id"]
-            c.enqueue(json.dumps(out))
+            c.enqueue(_dumps(out))
             return
         if mtype == "hello":
             raise MessageError("bad_message", "hello: already authenticated", "hello")
@@ -1211,8 +1291,6 @@ class RobotService:
             holder = self.clients.get(self.lease.holder)
             raise MessageError("lease_held", f"{mtype}: the lease is held by {self.lease.holder}"
                                f"{f' ({holder.name})' if holder else ''}", mtype)
-        self._record("/commands", {"source": "client", "session": c.session, "type": mtype,
-                                   "message": msg, "t_s": self.now_s()})
         if mtype == "set_target":
             self._set_target(msg.get("platform"), msg["position_mm"], mtype)
         elif mtype == "move":
@@ -1226,6 +1304,11 @@ class RobotService:
             self._set_geometry(msg["robot"])
         elif mtype == "set_observer":
             self._set_observer(msg["name"])
+        # recorded once acted on (a refusal is recorded, bounded, by handle_text); a geometry
+        # edit's description is recorded under /robot with its revision
+        rec = {"revision": self.revision} if mtype == "set_geometry" else msg
+        self._record("/commands", {"source": "client", "session": c.session, "type": mtype,
+                                   "message": rec, "t_s": self.now_s()})
 
     # --- lease ------------------------------------------------------------------------------
     def _lease_request(self, c: Client, action: str) -> None:
@@ -1233,8 +1316,7 @@ class RobotService:
         if action == "release":
             if holder != c.session:
                 raise MessageError("forbidden", "lease release: you do not hold the lease", "lease")
-            if self.move is not None:
-                self._end_move("stopped", "stopped", "the operator released the lease: move stopped")
+            self._abandon_moves("the operator released the lease: move stopped, valves closed", "stopped")
             self._set_holder(None)
             return
         if holder == c.session:
@@ -1247,8 +1329,7 @@ class RobotService:
                 raise MessageError("lease_held", f"lease acquire: held by {holder} ({h.name}), "
                                    f"active {silent:.1f} s ago (take-over after "
                                    f"{self.lease.timeout_s:g} s of silence)", "lease")
-            if self.move is not None:
-                self._end_move("stopped", "operator_lost", "the operator was silent: lease taken over")
+            self._abandon_moves("the operator was silent: lease taken over")
             log.info("lease taken over from %s (silent %.1f s) by %s", holder, silent, c.session)
         self._set_holder(c.session)
 
@@ -1305,8 +1386,16 @@ class RobotService:
             self._schedule_ik()  # latest set_target wins
 
     # --- move -------------------------------------------------------------------------------
+    #: After a reset that ended an e-stop's venting, a move waits this long [s] before its loop
+    #: takes the sensors' word for where the robot is (the TOF filter catches up with the vent
+    #: in 2-3 samples at 7 Hz: the loop's own lag_s, 0.35 s, and a margin).
+    SETTLE_AFTER_ESTOP_S = 0.5
+
     async def _move_request(self, c: Client, msg: dict, mine: int) -> None:
         async with self._cmd_lock:
+            wait = self._settle_until - time.monotonic()
+            if wait > 0 and mine == self._move_req:
+                await asyncio.sleep(wait)
             if mine != self._move_req:  # a newer move, or a stop, came while this one waited
                 self._error(c, "busy", "move: superseded before it started (the latest move, "
                             "or a stop, wins)", "move")
@@ -1315,9 +1404,14 @@ class RobotService:
                 await self._start_move(c, msg)
             except MessageError as e:
                 self._error(c, e.code, e.message, "move")
+            except Exception as exc:  # a bug: the move does not start, the client hears why
+                log.exception("starting a move")
+                if self.move is None:
+                    self.guard.disarm()
+                self._error(c, "not_ready", f"move: internal error: {exc}", "move")
 
     async def _start_move(self, c: Client, msg: dict) -> None:
-        if self.lease.holder != c.session:
+        if not self._owns_lease(c):
             raise MessageError("lease_held", "move: you no longer hold the lease", "move")
         if "position_mm" in msg:
             self._set_target(msg.get("platform"), msg["position_mm"], "move")
@@ -1343,6 +1437,7 @@ class RobotService:
         est = self._estimate_for_control()
         self.guard.arm()
         self.watchdog.armed = True
+        self._starting = gen
         try:
             res = await self.loop.run_in_executor(
                 self._control_pool, self._start_job, gen, tgt.position.copy(), tgt.platform, tol_m, est)
@@ -1350,13 +1445,19 @@ class RobotService:
             log.exception("move start failed")
             self.guard.disarm()
             raise MessageError("not_ready", f"move: {exc}", "move") from None
-        if gen != self._move_gen or res is None:
-            # stopped while starting: make sure it is really stopped (no other move can have
-            # started meanwhile: they wait for the command lock)
+        finally:
+            self._starting = None
+        if gen != self._move_gen or res is None or not self._owns_lease(c):
+            # stopped, or its operator gone, while starting: make sure it is really stopped
+            # (no other move can have started meanwhile: they wait for the command lock)
             if self.move is None:
                 self.guard.disarm()
                 self.watchdog.armed = False
+                if self.link_state == READY:
+                    self._safety_pool.submit(self.guard.halt, "move cancelled while it started")
             self._control_pool.submit(self._stop_job, "stopped", self.controller)
+            if gen == self._move_gen:
+                self._move_gen += 1
             return
         if not res.ok:
             self.guard.disarm()
@@ -1504,9 +1605,13 @@ class RobotService:
         self._hb_timer = None
         if self.move is None:
             return
-        holder = self.clients.get(self.lease.holder) if self.lease.holder else None
+        owner = self.clients.get(self.move.session)
+        if owner is None or self.lease.holder != self.move.session:
+            self._end_move("stopped", "operator_lost", "the operator who started this move is gone: "
+                           "move stopped, valves closed")
+            return
         now = time.monotonic()
-        last = holder.last_rx if holder is not None else -math.inf
+        last = owner.last_rx
         left = last + self.config.heartbeat_timeout_s - now
         if left > 0:
             self._hb_timer = self.loop.call_later(left, self._heartbeat_check)
@@ -1519,9 +1624,28 @@ class RobotService:
 
     # --- stop / estop / reset -----------------------------------------------------------
     def _cancel_pending_moves(self) -> None:
-        """Moves still waiting to start, or starting now, never will (a stop or an e-stop came)."""
+        """Moves still waiting to start, or starting now, never will (a stop or an e-stop came).
+
+        A move starting now (its loop may already send pulses) is disarmed at once: no pulse
+        passes from here on, and the valves are closed once its start returns."""
         self._move_req += 1
         self._move_gen += 1
+        if self._starting is not None and self.move is None and self.guard is not None:
+            self.guard.disarm()
+
+    def _owns_lease(self, c: Client) -> bool:
+        """``c`` is still connected and holds the lease."""
+        return self.clients.get(c.session) is c and self.lease.holder == c.session
+
+    def _abandon_moves(self, message: str, kind: str = "operator_lost") -> None:
+        """The lease holder is gone (disconnected, released, taken over): every move it started
+        or queued ends now, valves closed, and none of them starts afterwards."""
+        starting = self._starting is not None and self.move is None
+        self._cancel_pending_moves()
+        if self.move is not None:
+            self._end_move("stopped", kind, message)
+        elif starting and self.guard is not None and self.link_state == READY:
+            self._safety_pool.submit(self.guard.halt, "its operator left while the move started")
 
     def stop(self, c: Client | None = None) -> None:
         """Stop the move (or just close every valve): mode stopped."""
@@ -1533,16 +1657,25 @@ class RobotService:
                 self._safety_pool.submit(self.guard.halt, "stop")
             self._event("stopped", "valves closed (no move was running)")
 
+    #: While the e-stop is latched, a repeated e-stop sends ESTOP to the firmware again at most
+    #: this often [s] (one at a time), and is echoed to the clients and the log at most once
+    #: per ``ESTOP_ECHO_S``: an e-stop always works, a flood of them costs nothing.
+    ESTOP_RESEND_S = 0.1
+    ESTOP_ECHO_S = 1.0
+
     def estop(self, c: Client | None = None) -> None:
         """Emergency stop from any client: ESTOP to the firmware now, mode estop until reset."""
         t_rx = time.monotonic()
         who = f"{c.session} ({c.name})" if c is not None else "server"
+        if self.estop_latched and self.move is None and self._starting is None:
+            self._estop_again(who, t_rx)
+            return
         self._record("/commands", {"source": "client", "session": c.session if c else None,
                                    "type": "estop", "message": {}, "t_s": self.now_s()})
         if self.guard is not None:
             self.guard.mark_estopped()  # from now on no CLOSE cuts the venting
-            fut = self._safety_pool.submit(self.guard.estop)
-            fut.add_done_callback(lambda f: self._estop_sent(f, t_rx))
+            self._send_estop(t_rx)
+        self._estop_echo_t = t_rx
         was_moving = self.move is not None
         self._cancel_pending_moves()
         self.estop_latched = True
@@ -1551,8 +1684,30 @@ class RobotService:
         self.mode = "estop"
         self._event("estop", f"emergency stop by {who}: every actuator vents", {"source": who})
 
-    def _estop_sent(self, fut, t_rx: float) -> None:
+    def _send_estop(self, t_rx: float, repeat: bool = False) -> None:
+        """ESTOP to the firmware on the safety thread (never two queued)."""
+        self._estop_busy = True
+        self._estop_sent_t = t_rx
+        fut = self._safety_pool.submit(self.guard.estop)
+        fut.add_done_callback(lambda f: self._estop_sent(f, t_rx, repeat))
+
+    def _estop_again(self, who: str, t_rx: float) -> None:
+        """An e-stop while latched: sent again now and then, echoed now and then, counted."""
+        self._estop_repeats += 1
+        if self.guard is not None and not self._estop_busy and t_rx - self._estop_sent_t >= self.ESTOP_RESEND_S:
+            self.guard.mark_estopped()
+            self._send_estop(t_rx, repeat=True)
+        if t_rx - self._estop_echo_t >= self.ESTOP_ECHO_S:
+            n, self._estop_repeats = self._estop_repeats, 0
+            self._estop_echo_t = t_rx
+            self._record("/commands", {"source": "client", "session": None, "type": "estop",
+                                       "message": {"repeated": n}, "t_s": self.now_s()})
+            self._event("estop", f"emergency stop still latched ({n} more e-stop(s), the latest by {who}); "
+                        "send reset to release it", {"source": who, "repeated": n})
+
+    def _estop_sent(self, fut, t_rx: float, repeat: bool = False) -> None:
         """Safety thread: log the ESTOP outcome."""
+        self._estop_busy = False
         try:
             r = fut.result()
         except Exception as exc:
@@ -1560,7 +1715,7 @@ class RobotService:
             return
         dt = (time.monotonic() - t_rx) * 1e3
         if r.ok:
-            log.warning("ESTOP acknowledged %.1f ms after the request", dt)
+            log.log(logging.DEBUG if repeat else logging.WARNING, "ESTOP acknowledged %.1f ms after the request", dt)
         else:
             log.error("ESTOP not confirmed (%s %s): the firmware watchdog closes the valves",
                       r.reason, r.detail)
@@ -1580,9 +1735,17 @@ class RobotService:
             self._reset_ack_t = time.monotonic()
             was = self.estop_latched
             self.estop_latched = False
+            if was:
+                # the e-stop vented every actuator behind the loop's back: the venting ends
+                # here (valves closed), and the next move starts from what the sensors say,
+                # with a loop that has learned nothing from before the e-stop
+                await self.loop.run_in_executor(self._safety_pool, self.guard.halt, "reset after an e-stop")
+                self.controller = self.controller_factory(self.robot, self.guard, getattr(self.link, "info", None))
+                self._settle_until = time.monotonic() + self.SETTLE_AFTER_ESTOP_S
             if self.mode in ("estop", "stopped"):
                 self.mode = "idle"
-            self._event("reset", "faults cleared" + (" (emergency stop released)" if was else ""))
+            self._event("reset", "faults cleared" + (" (emergency stop released: valves closed, "
+                                                     "the loop starts again from the sensors)" if was else ""))
             self._push_state()
 
     # --- geometry / observer ------------------------------------------------------------
@@ -1591,6 +1754,16 @@ class RobotService:
             raise MessageError("busy", "set_geometry: refused while moving (stop first)", "set_geometry")
         try:
             robot = robot_from_dict(data, "set_geometry")
+            check_within_envelope(robot, self.envelope, "set_geometry")
+            for table in ("actuator", "sensors", "twin"):
+                if dict(robot.params.get(table, {})) != dict(self.robot.params.get(table, {})):
+                    raise RobotError(f"set_geometry: {table}: the model's parameters are the robot's "
+                                     f"(from {self.envelope.source}), not editable from a client: send them "
+                                     "unchanged")
+            workspace = self._compute_workspace(kin.Geometry.of(robot))
+            if workspace is not None and not np.isfinite(workspace).all():
+                raise RobotError("set_geometry: the description gives no finite pose (check radius_mm "
+                                 "and the lengths)")
         except RobotError as e:
             raise MessageError("invalid_geometry", str(e), "set_geometry") from None
         info = getattr(self.link, "info", None) if self.link is not None else None
@@ -1599,11 +1772,11 @@ class RobotService:
                 f"set_geometry: modules: the connected robot has {info.modules} modules with "
                 f"{','.join(map(str, info.actuators))} actuators; the description has "
                 f"{robot.n_modules} with {','.join(map(str, robot.actuator_counts))}"), "set_geometry")
-        self._apply_robot(robot)
+        self._apply_robot(robot, workspace)
         self._event("geometry", f"robot description replaced (revision {self.revision})",
                     {"revision": self.revision})
 
-    def _apply_robot(self, robot: Robot) -> None:
+    def _apply_robot(self, robot: Robot, workspace: Any = None) -> None:
         self.robot = robot
         self._wake_module = robot.n_modules
         self.revision += 1
@@ -1612,7 +1785,7 @@ class RobotService:
         self._check_robot_matches()
         if self.guard is not None:
             self.controller = self.controller_factory(robot, self.guard, getattr(self.link, "info", None))
-        self._workspace = self._compute_workspace()
+        self._workspace = workspace if workspace is not None else self._compute_workspace()
         if self.target is not None:
             if self.target.platform is not None and self.target.platform > robot.n_modules:
                 self.target = None

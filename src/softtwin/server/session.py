@@ -144,6 +144,8 @@ class Client:
         self.states_replaced = 0
         self.on_sent = on_sent
         self.task: asyncio.Task | None = None
+        self.refusal_bucket: TokenBucket | None = None  # refusals recorded (RobotService._refused)
+        self.refusals_unrecorded = 0
 
     def __repr__(self) -> str:
         return f"Client({self.session}, {self.name!r})"

@@ -107,6 +107,25 @@ def is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+#: The schema's bound on coordinates and times (``minimum`` / ``maximum`` of ``vec3`` and
+#: ``t_ms``): a 400-digit integer is JSON, but no coordinate, time or tolerance.
+NUMBER_MAX = 1e15
+
+
+def _too_large(v: Any) -> bool:
+    try:
+        return not abs(float(v)) <= NUMBER_MAX
+    except OverflowError:
+        return True
+
+
+def _magnitude(v: Any) -> str:
+    """``v`` in a few characters (an integer too long to print whole by its digit count)."""
+    if isinstance(v, int) and len(str(v)) > 20:
+        return f"an integer of {len(str(v))} digits"
+    return f"{float(v):.3g}"
+
+
 def is_integer(v: Any) -> bool:
     """A JSON Schema ``integer``: an int, or a float with an integral value (2020-12)."""
     if isinstance(v, bool):
@@ -159,6 +178,8 @@ class _Checker:
         v = self.msg[key]
         if not is_number(v):
             self.fail(key, f"must be a number, got {_kind(v)}")
+        if _too_large(v):
+            self.fail(key, f"must be within +-{NUMBER_MAX:g}, got {_magnitude(v)}")
         if gt is not None and not v > gt:
             self.fail(key, f"must be > {gt:g}, got {v!r}")
         if le is not None and not v <= le:
@@ -186,6 +207,8 @@ def _vec3(c: _Checker, key: str, code: str) -> None:
     for i, x in enumerate(v):
         if not is_number(x):
             c.fail(f"{key}[{i}]", f"must be a number, got {_kind(x)}", code)
+        if _too_large(x):
+            c.fail(f"{key}[{i}]", f"must be within +-{NUMBER_MAX:g} mm, got {_magnitude(x)}", code)
 
 
 def _robot(c: _Checker) -> None:
@@ -241,6 +264,8 @@ def _robot(c: _Checker) -> None:
 def _move_id(c, key: str) -> None:
     """A client's move id: an integer or a string of at most 64 characters."""
     v = c.msg[key]
+    if is_integer(v) and not abs(v) <= 2 ** 53:
+        c.fail(key, "an integer move id must be within +-2^53 (what JavaScript's numbers hold exactly)")
     if not (is_integer(v) or (isinstance(v, str) and len(v) <= 64)):
         c.fail(key, f"a move id must be an integer or a string of at most 64 characters, got {_kind(v)}")
 
@@ -314,4 +339,6 @@ def validate_client_message(msg: Any) -> str:
         c.fields(("type", "id"))
         if "id" in msg and not (is_integer(msg["id"]) or isinstance(msg["id"], str)):
             c.fail("id", f"must be an integer or a string, got {_kind(msg['id'])}")
+        if "id" in msg and is_integer(msg["id"]) and not abs(msg["id"]) <= 2 ** 53:
+            c.fail("id", "an integer id must be within +-2^53")
     return mtype
