@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from softtwin.twin.plant import ActuatorParams, Plant, replay
+from softtwin.model.actuator import ActuatorParams, Plant, replay
 
 
 def bench_step(n: int, steps: int) -> float:

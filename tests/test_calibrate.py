@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from softtwin import calibrate as cal
+from softtwin.model.actuator import ActuatorParams
 from softtwin.peterdata import load_camera_heights, load_step_responses, require_peter_data_dir
-from softtwin.twin.plant import ActuatorParams
 from softtwin.twin.sensors import SensorParams
 
 

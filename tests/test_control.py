@@ -10,8 +10,8 @@ import pytest
 from softtwin import kinematics as kin
 from softtwin.control import (ActuatorModel, ClosedLoop, FillBudget, MoveStatus, PIDLoop, observation_covariance,
                               solve_target)
+from softtwin.model.actuator import ActuatorParams, Plant, Valve
 from softtwin.move import SimSession
-from softtwin.twin.plant import ActuatorParams, Plant, Valve
 
 MM = 1e-3
 

@@ -61,8 +61,9 @@ from typing import Sequence
 
 import numpy as np
 
+from .model.actuator import ActuatorParams, Valve, linear_model_mm, replay
 from .peterdata import CameraHeights, LineIssue, StepResponseLog, load_camera_heights, load_step_response
-from .twin.plant import ActuatorParams, Valve, linear_model_mm, replay
+from .protocol import VENT_RATIO
 from .twin.sensors import SensorParams
 
 __all__ = [
@@ -864,9 +865,9 @@ def compare_models(fit: ActuatorFit, logs: Sequence[PreparedLog]) -> dict:
 
 
 def protocol_pulses(
-    fills_s: Sequence[float], t0_s: float = 8.0, hold_s: float = 4.5, vent_ratio: float = 3.5, rest_s: float = 1.5
+    fills_s: Sequence[float], t0_s: float = 8.0, hold_s: float = 4.5, vent_ratio: float = VENT_RATIO, rest_s: float = 1.5
 ) -> list[tuple[float, int, float]]:
-    """The upstream protocol: fill N, hold, vent 3.5 N, rest; for each N in ``fills_s``."""
+    """The upstream protocol: fill N, hold, vent ``vent_ratio`` N (3.5 N), rest; for each N in ``fills_s``."""
     pulses = []
     t = t0_s
     for d in fills_s:

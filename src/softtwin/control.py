@@ -12,11 +12,12 @@ One *cycle* (docs/control.md has the equations and the figures):
    first-cycle set keeps a stretched actuator from venting back to rest). With redundancy (the
    tip of several modules) a few nearby solutions are compared and one that needs clearly less
    valve time is preferred (venting is 2.5 times slower than filling on PETER).
-2. **Feed-forward** through the actuator model (:class:`ActuatorModel`: the twin's plant, the
-   robot's ``[actuator]`` table): per actuator the valve and the opening time T that bring the
-   length, ``aim_horizon_s`` after the pulse ends (dead time and creep during and after the
-   pulse included), to the IK length. First guess from the exponential inverse
-   (:func:`softtwin.twin.plant.pulse_for_elongation`), refined on the plant. Openings longer
+2. **Feed-forward** through the actuator model (:class:`ActuatorModel`: the plant of
+   :mod:`softtwin.model.actuator`, the one the twin simulates, with the robot's ``[actuator]``
+   table): per actuator the valve and the opening time T that bring the length,
+   ``aim_horizon_s`` after the pulse ends (dead time and creep during and after the pulse
+   included), to the IK length. First guess from the exponential inverse
+   (:func:`softtwin.model.actuator.pulse_for_elongation`), refined on the plant. Openings longer
    than the firmware's ``pulse_max`` are chained.
 3. **Settle**: wait ``lag_s`` after the valves close (the TOF filter catches up in 2-3 samples
    at 7 Hz), average the residual r = l_obs - L_model over ``window_s``.
@@ -62,8 +63,9 @@ from typing import Protocol, Sequence
 import numpy as np
 
 from . import kinematics as kin
+from .model.actuator import ActuatorParams, Plant, PlantState, Valve, pulse_for_elongation
+from .protocol import VENT_RATIO  # the firmware's fill counter drops by 1/VENT_RATIO ms per ms of venting
 from .robot import Robot
-from .twin.plant import ActuatorParams, Plant, PlantState, Valve, pulse_for_elongation
 
 __all__ = [
     "MODES",
@@ -83,8 +85,6 @@ MODES = ("idle", "moving", "reached", "timeout", "stopped", "failed")
 #: Firmware defaults (protocol v1): longest pulse, cumulative inflation limit [s].
 PULSE_MAX_S = 2.0
 FILL_MAX_S = 6.0
-#: The firmware's fill counter drops by 1/VENT_RATIO ms per ms of venting.
-VENT_RATIO = 3.5
 
 
 class Device(Protocol):
@@ -163,8 +163,8 @@ class MoveStatus:
 
 
 class ActuatorModel:
-    """The twin's actuator plant (:class:`softtwin.twin.plant.Plant`, the robot's ``[actuator]``
-    table) driven by the pulses the loop commands: the controller's copy of the robot's air.
+    """The actuator model (:class:`softtwin.model.actuator.Plant`, the one the twin simulates, with
+    the robot's ``[actuator]`` table) driven by the pulses the loop commands: the controller's copy of the robot's air.
 
     It tracks the state (held elongation y, creep c, stretch memory m) from the commands alone,
     with their dead time, and predicts what a pulse will do (:meth:`simulate`) or which pulse

@@ -12,7 +12,7 @@ and reports MAE, RMSE, std, max, Q1 and Q3 of the X, Y and "Global" (horizontal)
   lengths_trajectory`, sums of sinusoids reaching out to 95 % of each actuator's range, so the
   robot sweeps its workspace out to the boundary). A simple per-actuator feedback on the twin's
   *true* plant lengths sends the valve pulses (each control period, the pulse that the plant
-  inverse :func:`~softtwin.twin.plant.pulse_for_elongation` says brings the actuator to where
+  inverse :func:`~softtwin.model.actuator.pulse_for_elongation` says brings the actuator to where
   the target will be one period later). This is "the robot moving", not the subject: the
   observer is.
 - **the observer** (:func:`softtwin.observers.make_observer`) runs on the telemetry samples,
@@ -124,7 +124,7 @@ class _Tracker:
         self.pulse_max_s = dev.info.pulse_max_s if dev.info else 2.0
 
     def step(self, t: float) -> None:
-        from .twin.plant import Valve, pulse_for_elongation
+        from .model.actuator import Valve, pulse_for_elongation
 
         L = self.sim.lengths()
         goal = self.target(t + CONTROL_PERIOD_S)  # where the target will be one period on

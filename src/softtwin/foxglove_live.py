@@ -8,7 +8,7 @@ publishes, every time :meth:`FoxgloveLive.publish` is called (throttled to ``max
 topic              schema                          what
 =================  ==============================  ===========================================
 ``/scene``         foxglove.SceneUpdate            platform discs (cylinders), actuators
-                                                   (lines), tip and target (spheres)
+                                                   (lines), the target (a sphere)
 ``/tf``            foxglove.FrameTransforms        ``world`` -> ``platform_i``, ``tip``
 ``/tip_pose``      foxglove.PoseInFrame            the tip in ``world``
 ``/sensors``       JSON (schema below)             raw and filtered TOF, roll/pitch, lengths,
@@ -17,7 +17,9 @@ topic              schema                          what
 
 Frames and units are docs/design.md's: ``world`` is the robot base, Z up, metres in the scene and
 transforms, explicit ``_mm`` / ``_deg`` in ``/sensors``. ``docs/foxglove-layout.json`` is a
-layout with a 3D panel and plots of these topics.
+layout with a 3D panel and plots of these topics. The scene, transforms and tip pose are built by
+:mod:`softtwin.viz.foxglove`, as the recordings' are (the same scene, sizes and colours), and sent
+as foxglove-sdk messages.
 
 The lead wires it into the server: create it with the robot, :meth:`~FoxgloveLive.start` it
 with the port, call :meth:`~FoxgloveLive.publish` with each new estimate, :meth:`~FoxgloveLive.stop`
@@ -33,7 +35,9 @@ import time
 
 import numpy as np
 
+from . import kinematics as kin
 from .robot import Robot
+from .viz import foxglove as viz
 
 __all__ = ["FoxgloveLive", "SENSORS_SCHEMA", "TOPICS"]
 
@@ -65,11 +69,33 @@ def _num(v, scale=1.0, digits=3):
     return round(v, digits) if math.isfinite(v) else None
 
 
-def _rotation_to_quat(R) -> tuple[float, float, float, float]:
-    from .ros2.convert import quat_from_matrix
+#: Which foxglove-sdk message class a field of the dicts of :mod:`softtwin.viz.foxglove` holds.
+_SDK_FIELDS = {
+    "timestamp": "Timestamp", "lifetime": "Duration", "pose": "Pose", "position": "Vector3",
+    "orientation": "Quaternion", "rotation": "Quaternion", "translation": "Vector3", "size": "Vector3",
+    "color": "Color", "colors": "Color", "points": "Point3", "cylinders": "CylinderPrimitive",
+    "spheres": "SpherePrimitive", "lines": "LinePrimitive", "entities": "SceneEntity",
+    "deletions": "SceneEntityDeletion", "transforms": "FrameTransform", "metadata": "KeyValuePair",
+}
+#: Integer ``type`` fields: the SDK's enum of each message.
+_SDK_ENUMS = {"LinePrimitive": "LinePrimitiveLineType", "SceneEntityDeletion": "SceneEntityDeletionType"}
 
-    q = quat_from_matrix(np.asarray(R, float))
-    return tuple(float(v) for v in q)
+
+def _sdk(name: str, d: dict):
+    """foxglove-sdk message ``name`` from its dict in Foxglove's JSON layout (:mod:`softtwin.viz.foxglove`)."""
+    import foxglove.messages as fm
+
+    kwargs = {}
+    for key, v in d.items():
+        sub = _SDK_FIELDS.get(key)
+        if sub is not None:
+            v = [_sdk(sub, x) for x in v] if isinstance(v, list) else _sdk(sub, v)
+        elif key == "type" and name in _SDK_ENUMS:  # an integer in the JSON layout, an enum in the SDK
+            enum = getattr(fm, _SDK_ENUMS[name])
+            v = next(m for m in (getattr(enum, a) for a in dir(enum))
+                     if isinstance(m, enum) and m.value == int(v))
+        kwargs[key] = v
+    return getattr(fm, name)(**kwargs)
 
 
 class FoxgloveLive:
@@ -102,6 +128,7 @@ class FoxgloveLive:
         self.published = 0
         self._last_t = -math.inf
         self._lock = threading.Lock()
+        self._geo: tuple | None = None  # (robot, its kinematics.Geometry) of the last scene
 
     # --- life cycle ----------------------------------------------------------------------------
     def start(self, port: int = 8765) -> int:
@@ -230,71 +257,16 @@ class FoxgloveLive:
         self.channels["/sensors"].log(msg, log_time=t_ns)
 
     def _publish_tf(self, pose, t_ns) -> None:
-        from foxglove.messages import (FrameTransform, FrameTransforms, Pose, PoseInFrame, Quaternion,
-                                       Timestamp, Vector3)
+        from foxglove.messages import FrameTransforms
 
-        ts = Timestamp(sec=t_ns // 1_000_000_000, nsec=t_ns % 1_000_000_000)
-        world = self.frame("world")
-        R_up = np.asarray(pose.R_upper, float)
-        P = np.asarray(pose.p_upper, float)
-        frames = []
-        for i in range(P.shape[0]):
-            q = _rotation_to_quat(R_up[i])
-            frames.append(FrameTransform(
-                timestamp=ts, parent_frame_id=world, child_frame_id=self.frame(f"platform_{i + 1}"),
-                translation=Vector3(x=float(P[i, 0]), y=float(P[i, 1]), z=float(P[i, 2])),
-                rotation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3])))
-        tip = np.asarray(pose.p_tip, float)
-        q = _rotation_to_quat(R_up[-1])
-        frames.append(FrameTransform(
-            timestamp=ts, parent_frame_id=world, child_frame_id=self.frame("tip"),
-            translation=Vector3(x=float(tip[0]), y=float(tip[1]), z=float(tip[2])),
-            rotation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3])))
+        frames = [_sdk("FrameTransform", f) for f in viz.frame_transforms(pose, t_ns, self.prefix)]
         self.channels["/tf"].log(FrameTransforms(transforms=frames), log_time=t_ns)
-        self.channels["/tip_pose"].log(PoseInFrame(
-            timestamp=ts, frame_id=world,
-            pose=Pose(position=Vector3(x=float(tip[0]), y=float(tip[1]), z=float(tip[2])),
-                      orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))), log_time=t_ns)
+        self.channels["/tip_pose"].log(_sdk("PoseInFrame", viz.tip_pose(pose, t_ns, self.prefix)), log_time=t_ns)
 
     def _publish_scene(self, pose, target, valves, t_ns) -> None:
-        from foxglove.messages import (Color, CylinderPrimitive, LinePrimitive, LinePrimitiveLineType, Point3,
-                                       Pose, Quaternion, SceneEntity, SceneUpdate, SpherePrimitive, Timestamp,
-                                       Vector3)
-
-        from .ros2.convert import marker_geometry
-
-        geo = marker_geometry(pose, self.robot)
-        if geo is None:
-            return
-        ts = Timestamp(sec=t_ns // 1_000_000_000, nsec=t_ns % 1_000_000_000)
-
-        def vec(p):
-            return Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
-
-        cylinders = []
-        for k, (xyz, q, diameter, thickness) in enumerate(geo.discs):
-            cylinders.append(CylinderPrimitive(
-                pose=Pose(position=vec(xyz), orientation=Quaternion(x=float(q[0]), y=float(q[1]),
-                                                                    z=float(q[2]), w=float(q[3]))),
-                size=Vector3(x=float(diameter), y=float(diameter), z=float(thickness)),
-                bottom_scale=1.0, top_scale=1.0,
-                color=Color(r=0.55, g=0.57, b=0.6, a=0.9) if k == 0 else Color(r=0.85, g=0.85, b=0.88, a=0.9)))
-        points, colors = [], []
-        for j, (a, b) in enumerate(geo.segments):
-            v = valves[j] if j < len(valves) else "-"
-            c = (Color(r=0.9, g=0.35, b=0.2, a=1.0) if v == "I" else Color(r=0.2, g=0.5, b=0.95, a=1.0)
-                 if v == "V" else Color(r=0.95, g=0.75, b=0.2, a=1.0))
-            points += [Point3(x=float(a[0]), y=float(a[1]), z=float(a[2])),
-                       Point3(x=float(b[0]), y=float(b[1]), z=float(b[2]))]
-            colors += [c, c]
-        lines = [LinePrimitive(type=LinePrimitiveLineType.LineList, thickness=0.006, scale_invariant=False,
-                               points=points, colors=colors, color=Color(r=0.95, g=0.75, b=0.2, a=1.0))]
-        spheres = [SpherePrimitive(pose=Pose(position=vec(geo.tip), orientation=Quaternion(x=0, y=0, z=0, w=1)),
-                                   size=Vector3(x=0.01, y=0.01, z=0.01), color=Color(r=0.9, g=0.1, b=0.1, a=1.0))]
-        if target is not None:
-            spheres.append(SpherePrimitive(
-                pose=Pose(position=vec(np.asarray(target[1], float)), orientation=Quaternion(x=0, y=0, z=0, w=1)),
-                size=Vector3(x=0.008, y=0.008, z=0.008), color=Color(r=0.1, g=0.8, b=0.2, a=0.8)))
-        entity = SceneEntity(timestamp=ts, frame_id=self.frame("world"), id="robot", frame_locked=False,
-                             cylinders=cylinders, lines=lines, spheres=spheres)
-        self.channels["/scene"].log(SceneUpdate(entities=[entity]), log_time=t_ns)
+        if self._geo is None or self._geo[0] is not self.robot:
+            self._geo = (self.robot, kin.Geometry.of(self.robot))
+        target_m = None if target is None else np.asarray(target[1], float)
+        scene = viz.scene_update(self._geo[1], pose, t_ns, target_m, valves, self.prefix)
+        if scene is not None:
+            self.channels["/scene"].log(_sdk("SceneUpdate", scene), log_time=t_ns)

@@ -50,6 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from .evaluation import error_table, format_table
+from .model.rotations import matrix_from_quaternion
 
 __all__ = [
     "MocapError",
@@ -353,12 +354,6 @@ def axis_matrix(spec: str = "y-up") -> np.ndarray:
     return A
 
 
-def _quat_to_matrix(q) -> np.ndarray:
-    from .ros2.convert import matrix_from_quat
-
-    return matrix_from_quat(q)
-
-
 def to_robot(p_motive_m, axes: str = "y-up", calibration=None) -> np.ndarray:
     """Motive positions (..., 3) [m] -> the robot's world frame [m].
 
@@ -431,7 +426,7 @@ def calibration_from_body(take: MotiveTake, name: str, axes: str = "y-up",
     p = tr.position[ok].mean(axis=0)
     q = tr.rotation[ok]
     q = q * np.where((q @ q[0]) < 0, -1.0, 1.0)[:, None]  # one hemisphere before averaging
-    Rb = A @ _quat_to_matrix(q.mean(axis=0)) @ A.T  # body orientation in the Z-up frame
+    Rb = A @ matrix_from_quaternion(q.mean(axis=0)) @ A.T  # body orientation in the Z-up frame
     pb = A @ p
     R = Rb.T
     t = -R @ pb - np.asarray(offset_m, float)

@@ -48,6 +48,9 @@ from pathlib import Path
 
 import numpy as np
 
+# the upstream protocol's: a vent command for N ms of cumulative inflation opens the vent for 3.5 N
+from .protocol import VENT_RATIO
+
 __all__ = [
     "LineIssue",
     "StepResponseLog",
@@ -65,13 +68,10 @@ __all__ = [
     "load_stream_inputs",
     "load_camera_heights",
     "TOF_SENTINELS_MM",
-    "VENT_RATIO",
 ]
 
 #: VL53L0X readings that mean "no target / out of range", not a distance [mm].
 TOF_SENTINELS_MM = (0, 8190, 8191)
-#: Upstream protocol: a vent command for N ms of cumulative inflation opens the vent for 3.5 N.
-VENT_RATIO = 3.5
 #: Text the sketch prints after each board reset.
 RESET_BANNER = "VL53L0X test"
 

@@ -64,7 +64,12 @@ MAX_FIELD = 160
 SEQ_MOD = 65536
 #: A host seq is new when 1 <= (seq - last) mod 65536 <= SEQ_WINDOW.
 SEQ_WINDOW = 32767
-#: Venting is this many times slower than filling on PETER (fill accounting, legacy quirk).
+#: Venting is this many times slower than filling on PETER (fill accounting, legacy quirk): the
+#: firmware's fill counter drops by 1/VENT_RATIO ms per ms of venting, and the upstream protocol's
+#: vent command for N ms of cumulative inflation opens the vent for VENT_RATIO N ms
+#: (protocol/serial/README.md; firmware/include/softtwin/config.h keeps it as 7/2). The one
+#: definition in Python: the controller, the twin's firmware, the legacy link and the PETER
+#: data parsers import it from here.
 VENT_RATIO = 3.5
 DEFAULT_PULSE_MAX_MS = 2000
 DEFAULT_FILL_MAX_MS = 6000

@@ -43,6 +43,11 @@ from typing import Any, Iterator
 
 import numpy as np
 
+# The Foxglove messages are built in softtwin.viz.foxglove (shared with the live view); the three
+# builders stay importable from here for the server.
+from .viz.foxglove import FOXGLOVE_SCHEMAS, foxglove_time, scene_update
+from .viz.foxglove import quaternion as quaternion_from_matrix
+
 __all__ = [
     "Recorder",
     "SCHEMAS",
@@ -61,89 +66,6 @@ log = logging.getLogger(__name__)
 _NUM = {"type": "number"}
 _NUM_OR_NULL = {"type": ["number", "null"]}
 _VEC3_M = {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3}
-_TIME = {
-    "type": "object", "title": "time",
-    "properties": {"sec": {"type": "integer", "minimum": 0},
-                   "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
-}
-_DURATION = {
-    "type": "object", "title": "duration",
-    "properties": {"sec": {"type": "integer"},
-                   "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
-}
-_FVEC3 = {"title": "foxglove.Vector3", "type": "object",
-          "properties": {"x": _NUM, "y": _NUM, "z": _NUM}}
-_FPOINT3 = {"title": "foxglove.Point3", "type": "object",
-            "properties": {"x": _NUM, "y": _NUM, "z": _NUM}}
-_FQUAT = {"title": "foxglove.Quaternion", "type": "object",
-          "properties": {"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM}}
-_FPOSE = {"title": "foxglove.Pose", "type": "object",
-          "properties": {"position": _FVEC3, "orientation": _FQUAT}}
-_FCOLOR = {"title": "foxglove.Color", "type": "object",
-           "properties": {"r": _NUM, "g": _NUM, "b": _NUM, "a": _NUM}}
-
-#: Foxglove's schemas (the subset of fields softtwin writes, same names and layout).
-FOXGLOVE_SCHEMAS: dict[str, dict] = {
-    "foxglove.FrameTransform": {
-        "title": "foxglove.FrameTransform",
-        "description": "A transform between two reference frames in 3D space",
-        "type": "object",
-        "properties": {
-            "timestamp": _TIME,
-            "parent_frame_id": {"type": "string"},
-            "child_frame_id": {"type": "string"},
-            "translation": _FVEC3,
-            "rotation": _FQUAT,
-        },
-    },
-    "foxglove.PoseInFrame": {
-        "title": "foxglove.PoseInFrame",
-        "description": "A timestamped pose for an object or reference frame in 3D space",
-        "type": "object",
-        "properties": {"timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _FPOSE},
-    },
-    "foxglove.SceneUpdate": {
-        "title": "foxglove.SceneUpdate",
-        "description": "An update to the entities displayed in a 3D scene",
-        "type": "object",
-        "properties": {
-            "deletions": {"type": "array", "items": {
-                "title": "foxglove.SceneEntityDeletion", "type": "object",
-                "properties": {"timestamp": _TIME, "type": {"type": "integer"},
-                               "id": {"type": "string"}}}},
-            "entities": {"type": "array", "items": {
-                "title": "foxglove.SceneEntity", "type": "object",
-                "properties": {
-                    "timestamp": _TIME,
-                    "frame_id": {"type": "string"},
-                    "id": {"type": "string"},
-                    "lifetime": _DURATION,
-                    "frame_locked": {"type": "boolean"},
-                    "metadata": {"type": "array", "items": {
-                        "title": "foxglove.KeyValuePair", "type": "object",
-                        "properties": {"key": {"type": "string"}, "value": {"type": "string"}}}},
-                    "cylinders": {"type": "array", "items": {
-                        "title": "foxglove.CylinderPrimitive", "type": "object",
-                        "properties": {"pose": _FPOSE, "size": _FVEC3, "bottom_scale": _NUM,
-                                       "top_scale": _NUM, "color": _FCOLOR}}},
-                    "spheres": {"type": "array", "items": {
-                        "title": "foxglove.SpherePrimitive", "type": "object",
-                        "properties": {"pose": _FPOSE, "size": _FVEC3, "color": _FCOLOR}}},
-                    "lines": {"type": "array", "items": {
-                        "title": "foxglove.LinePrimitive", "type": "object",
-                        "properties": {
-                            "type": {"type": "integer", "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST"},
-                            "pose": _FPOSE, "thickness": _NUM,
-                            "scale_invariant": {"type": "boolean"},
-                            "points": {"type": "array", "items": _FPOINT3},
-                            "color": _FCOLOR,
-                            "colors": {"type": "array", "items": _FCOLOR},
-                            "indices": {"type": "array", "items": {"type": "integer", "minimum": 0}},
-                        }}},
-                }}},
-        },
-    },
-}
 
 
 def _obj(title: str, description: str, props: dict, required: tuple = ()) -> dict:
@@ -225,82 +147,6 @@ TOPICS: dict[str, str] = {
 
 
 # --- helpers -----------------------------------------------------------------------------------
-
-def foxglove_time(t_ns: int) -> dict[str, int]:
-    """``{"sec", "nsec"}`` of a time in integer nanoseconds."""
-    sec, nsec = divmod(int(t_ns), 1_000_000_000)
-    return {"sec": max(0, sec), "nsec": nsec}
-
-
-def quaternion_from_matrix(R) -> dict[str, float]:
-    """Unit quaternion ``{"x", "y", "z", "w"}`` of a rotation matrix (3, 3) (Shepperd's method)."""
-    R = np.asarray(R, dtype=float)
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        w, x, y, z = 0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        w, x, y, z = (R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        w, x, y, z = (R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s
-    else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        w, x, y, z = (R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s
-    n = math.sqrt(w * w + x * x + y * y + z * z) or 1.0
-    return {"x": x / n, "y": y / n, "z": z / n, "w": w / n}
-
-
-def _v(p) -> dict[str, float]:
-    return {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
-
-
-def scene_update(geo, pose, t_ns: int, target_m=None) -> dict[str, Any]:
-    """A ``foxglove.SceneUpdate`` drawing the robot: platforms as discs, actuators as lines.
-
-    Parameters
-    ----------
-    geo : softtwin.kinematics.Geometry
-    pose : softtwin.kinematics.Pose
-        Unbatched, finite.
-    t_ns : int
-        Timestamp [ns].
-    target_m : array_like (3,), optional
-        Drawn as a small sphere.
-    """
-    ts = foxglove_time(t_ns)
-    cylinders, points = [], []
-    for i in range(geo.n_modules):
-        r = float(geo.radius[i])
-        for p, R in ((pose.p_lower[i], pose.R_lower[i]), (pose.p_upper[i], pose.R_upper[i])):
-            cylinders.append({
-                "pose": {"position": _v(p), "orientation": quaternion_from_matrix(R)},
-                "size": {"x": 2.2 * r, "y": 2.2 * r, "z": 0.002},
-                "bottom_scale": 1.0, "top_scale": 1.0,
-                "color": {"r": 0.55, "g": 0.6, "b": 0.7, "a": 0.9},
-            })
-        anchors = geo.anchors(i)
-        lo = pose.p_lower[i] + anchors @ pose.R_lower[i].T
-        hi = pose.p_upper[i] + anchors @ pose.R_upper[i].T
-        for a, b in zip(lo, hi):
-            points.extend((_v(a), _v(b)))
-    identity = {"position": _v((0, 0, 0)), "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
-    entity: dict[str, Any] = {
-        "timestamp": ts, "frame_id": "world", "id": "robot",
-        "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False,
-        "cylinders": cylinders,
-        "lines": [{"type": 2, "pose": identity, "thickness": 0.004, "scale_invariant": False,
-                   "points": points, "color": {"r": 0.95, "g": 0.55, "b": 0.15, "a": 1.0}}],
-        "spheres": [],
-    }
-    if target_m is not None:
-        entity["spheres"].append({
-            "pose": {"position": _v(target_m), "orientation": identity["orientation"]},
-            "size": {"x": 0.006, "y": 0.006, "z": 0.006},
-            "color": {"r": 0.1, "g": 0.8, "b": 0.3, "a": 0.9}})
-    return {"deletions": [], "entities": [entity]}
-
 
 def recording_path(directory: str | Path, prefix: str = "softtwin") -> Path:
     """A new file name in ``directory``: ``softtwin-YYYYmmdd-HHMMSS[-N].mcap``."""

@@ -34,11 +34,11 @@ TWIN_DEFAULTS: dict[str, float] = {
 def parameter_tables() -> dict[str, dict[str, float]]:
     """Optional tables of numeric model parameters, robot-wide, with their defaults.
 
-    ``actuator`` and ``sensors`` are the fields of :class:`softtwin.twin.plant.ActuatorParams`
+    ``actuator`` and ``sensors`` are the fields of :class:`softtwin.model.actuator.ActuatorParams`
     and :class:`softtwin.twin.sensors.SensorParams` (defaults fitted to the real PETER data, see
     docs/twin.md): one source of truth for names, defaults and validity.
     """
-    from .twin.plant import ActuatorParams
+    from .model.actuator import ActuatorParams
     from .twin.sensors import SensorParams
 
     return {"actuator": ActuatorParams().to_table(), "sensors": SensorParams().to_table(), "twin": dict(TWIN_DEFAULTS)}
@@ -46,7 +46,7 @@ def parameter_tables() -> dict[str, dict[str, float]]:
 
 def _check_table(name: str, values: dict[str, float]) -> None:
     """Run the model's own validation of a parameter table (ValueError names the key)."""
-    from .twin.plant import ActuatorParams
+    from .model.actuator import ActuatorParams
     from .twin.sensors import SensorParams
 
     if name == "actuator":

@@ -12,7 +12,7 @@ from faults_helpers import (NEAR, WsClient, ensure_idle, fault_server, figure, r
                             start_actuating_move)
 from softtwin import kinematics as kin
 from softtwin.move import SimSession
-from softtwin.twin.plant import Valve
+from softtwin.model.actuator import Valve
 
 MM = 1e-3
 

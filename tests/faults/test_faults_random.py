@@ -25,7 +25,7 @@ Checked on the twin's own records, not on what the controller believes:
   inflation counter, read as it executes each command and at the end, and integrated again from
   the command log (which must give the firmware's counters): never above ``fill_max``;
 - the simulated robot's valve log replayed through the twin's own plant (exact closed form,
-  :func:`softtwin.twin.plant.replay`, checked against the twin's final lengths): the true peak
+  :func:`softtwin.model.actuator.replay`, checked against the twin's final lengths): the true peak
   each ``INF`` leads to (up to the next command on that actuator, at most 5 s after it) against
   the length limit in force when it was sent, in that description's terms (:func:`_described`),
   and every true length against the physical burst length;
@@ -61,7 +61,7 @@ from softtwin import protocol as p
 from softtwin.move import SimSession
 from softtwin.robot import RobotError, default_robot_path, load_robot, robot_from_dict
 from softtwin.twin.firmware import FILL_UNITS_PER_INFLATE_MS, FILL_UNITS_PER_VENT_MS
-from softtwin.twin.plant import ActuatorParams, Valve, replay
+from softtwin.model.actuator import ActuatorParams, Valve, replay
 
 MM = 1e-3
 N_SEQUENCES = 10_000

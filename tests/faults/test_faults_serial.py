@@ -10,7 +10,7 @@ import tracemalloc
 from faults_helpers import (actuation_after, fault_clients, fault_server, figure, lines_after,  # noqa: F401
                             start_actuating_move, wait_for)
 from softtwin import protocol as p
-from softtwin.twin.plant import Valve
+from softtwin.model.actuator import Valve
 
 
 def test_f04_serial_unplugged_mid_pulse(fault_server, fault_clients):

@@ -9,7 +9,8 @@ import pytest
 
 from softtwin import link as L
 from softtwin import protocol as p
-from softtwin.legacy import VENT_RATIO, LegacyLink
+from softtwin.legacy import LegacyLink
+from softtwin.protocol import VENT_RATIO
 from fake_firmware import FakeLegacyBoard, Pty
 
 FAST = dict(boot_s=0.15, poll_hz=25, silence_timeout_s=0.4, reconnect_delay_s=0.05)

@@ -95,7 +95,7 @@ def test_markers_draw_the_platforms_and_the_actuators(listener, bridge):
     by_ns = {}
     for m in ma.markers:
         by_ns.setdefault(m.ns, []).append(m)
-    assert len(by_ns[f"{bridge.ns}/platforms"]) == 3  # base + 2 upper platforms
+    assert len(by_ns[f"{bridge.ns}/platforms"]) == 4  # both ends of 2 modules (softtwin.viz.scene)
     (lines,) = by_ns[f"{bridge.ns}/actuators"]
     assert len(lines.points) == 2 * 6
 

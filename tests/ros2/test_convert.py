@@ -1,4 +1,8 @@
-"""Pose -> ROS message numbers (no ROS needed): quaternions, frames, targets, markers."""
+"""Pose -> ROS message numbers (no ROS needed): IMU quaternions, frames, targets.
+
+The rotations are tested in tests/model/test_rotations.py, the markers' geometry (shared with the
+Foxglove scene) in tests/viz/test_scene.py.
+"""
 
 from __future__ import annotations
 
@@ -8,9 +12,11 @@ import numpy as np
 import pytest
 
 from softtwin import kinematics as kin
+from softtwin.model.rotations import matrix_from_quaternion
 from softtwin.robot import default_robot_path, load_robot
 from softtwin.ros2 import convert as cv
 from softtwin.ros2.source import parse_server_url
+from softtwin.viz.scene import scene_geometry
 
 
 @pytest.fixture(scope="module")
@@ -25,34 +31,10 @@ def bent_pose(robot):
     return kin.fk_lengths(geo, lengths)
 
 
-def random_rotations(n, seed=0):
-    rng = np.random.default_rng(seed)
-    q = rng.normal(size=(n, 4))
-    return cv.matrix_from_quat(q)
-
-
-def test_quaternions_round_trip_through_rotation_matrices():
-    R = random_rotations(200)
-    q = cv.quat_from_matrix(R)
-    assert np.allclose(np.linalg.norm(q, axis=-1), 1.0)
-    assert np.all(q[:, 3] >= 0)
-    assert np.allclose(cv.matrix_from_quat(q), R, atol=1e-12)
-
-
-def test_quaternions_of_half_turns_are_exact():
-    for axis in range(3):
-        R = np.diag([-1.0, -1.0, -1.0])
-        R[axis, axis] = 1.0
-        q = cv.quat_from_matrix(R)
-        expected = np.zeros(4)
-        expected[axis] = 1.0
-        assert np.allclose(q, expected)
-
-
 def test_imu_orientation_is_rx_roll_times_ry_pitch_with_no_yaw():
     for roll, pitch in [(0.0, 0.0), (0.1, -0.2), (-0.3, 0.25), (1.2, -0.9)]:
         q = cv.imu_orientation(roll, pitch)
-        R = cv.matrix_from_quat(q)
+        R = matrix_from_quaternion(q)
         assert np.allclose(R, kin.rot_x(roll) @ kin.rot_y(pitch), atol=1e-12)
         assert np.allclose(R[:, 2], kin.normal_from_roll_pitch(roll, pitch))
 
@@ -71,11 +53,11 @@ def test_frames_cover_platforms_tip_and_tofs_with_the_pose_values(robot, bent_po
     for i in range(2):
         xyz, q = frames[f"peter/platform_{i + 1}"]
         assert np.allclose(xyz, bent_pose.p_upper[i])
-        assert np.allclose(cv.matrix_from_quat(q), bent_pose.R_upper[i], atol=1e-12)
+        assert np.allclose(matrix_from_quaternion(q), bent_pose.R_upper[i], atol=1e-12)
     xyz, q = frames["peter/tof_2"]
     assert np.allclose(xyz, bent_pose.p_lower[1])
     # a Range measures along x: the TOF frame's x axis is the lower platform's z axis
-    assert np.allclose(cv.matrix_from_quat(q)[:, 0], bent_pose.R_lower[1][:, 2], atol=1e-12)
+    assert np.allclose(matrix_from_quaternion(q)[:, 0], bent_pose.R_lower[1][:, 2], atol=1e-12)
 
 
 def test_frames_leave_out_what_is_not_observable_yet(robot, bent_pose):
@@ -83,7 +65,7 @@ def test_frames_leave_out_what_is_not_observable_yet(robot, bent_pose):
         bent_pose.p_lower, bent_pose.R_lower, bent_pose.p_upper, bent_pose.R_upper,
         bent_pose.p_tip, bent_pose.lengths)))
     assert cv.frame_transforms(nan_pose, cv.FrameNames("peter")) == []
-    assert cv.marker_geometry(nan_pose, robot) is None
+    assert scene_geometry(kin.Geometry.of(robot), nan_pose) is None
 
 
 def test_joint_names_count_modules_from_one_and_actuators_from_zero(robot):
@@ -108,14 +90,6 @@ def test_a_target_frame_of_no_platform_is_refused(frame):
                                       ("9 modules", "r9_modules")])
 def test_namespaces_are_valid_ros_names(name, ns):
     assert cv.sanitize_namespace(name) == ns
-
-
-def test_markers_have_a_disc_per_platform_and_a_segment_per_actuator(robot, bent_pose):
-    geo = cv.marker_geometry(bent_pose, robot)
-    assert len(geo.discs) == 1 + robot.n_modules
-    assert geo.segments.shape == (robot.n_actuators, 2, 3)
-    seg_len = np.linalg.norm(geo.segments[:, 1] - geo.segments[:, 0], axis=-1)
-    assert np.allclose(seg_len, bent_pose.lengths, atol=2e-3)  # chords of the bent actuators
 
 
 def test_a_pose_rebuilt_from_a_state_message_keeps_positions_and_normals(robot, bent_pose):

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from softtwin import protocol as p
+from softtwin.model.actuator import Valve
 from softtwin.robot import load_robot
 from softtwin.twin.clock import VirtualClock
 from softtwin.twin.firmware import TOF_STALE_MS, TX_ANSWER_RESERVE, FirmwareEmulator
-from softtwin.twin.plant import Valve
 from softtwin.twin.robot import SimulatedRobot
 
 REPO = Path(__file__).resolve().parents[2]

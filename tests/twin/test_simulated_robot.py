@@ -9,10 +9,10 @@ import pytest
 from softtwin import kinematics as kin
 from softtwin import protocol as p
 from softtwin.link import ImuSample, StatusSample, TofSample
+from softtwin.model.actuator import Valve
 from softtwin.robot import robot_from_dict
 from softtwin.twin.clock import Clock, RealClock, VirtualClock
 from softtwin.twin.device import VirtualDevice
-from softtwin.twin.plant import Valve
 from softtwin.twin.robot import ImuReading, SimulatedRobot, TofReading
 
 N = 6

@@ -7,12 +7,14 @@ Conventions (REP-103, REP-105 style, docs/design.md):
   ``<ns>/tip`` and ``<ns>/tof_<i>`` (TOF i: at the origin of the lower platform B_i, its **x**
   axis along B_i's z axis, since a ``sensor_msgs/Range`` measures along the frame's x axis);
   every frame is a child of ``<ns>/world`` (a flat tree, published on ``/tf``);
-- quaternions are (x, y, z, w), as in ``geometry_msgs/Quaternion``;
+- quaternions are (x, y, z, w), as in ``geometry_msgs/Quaternion``, w >= 0
+  (:mod:`softtwin.model.rotations`);
 - joint names are ``m<i>_a<j>`` (module i 1-based, actuator j 0-based, as on the wire), joint
   positions are actuator lengths [m].
 
-Every function here takes numpy arrays and plain numbers and returns them; :mod:`.messages`
-fills the ROS messages from them.
+Every function here takes numpy arrays and plain numbers and returns them; :mod:`.node`
+fills the ROS messages from them. What the markers draw (and their sizes and colours) is
+:mod:`softtwin.viz.scene`'s, shared with the Foxglove scene.
 """
 
 from __future__ import annotations
@@ -24,13 +26,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import kinematics as kin
+from ..model.rotations import quaternion_from_matrix
 from ..robot import Robot
 
 __all__ = [
     "FrameNames",
     "sanitize_namespace",
-    "quat_from_matrix",
-    "matrix_from_quat",
     "imu_orientation",
     "imu_orientation_covariance",
     "UNKNOWN_COVARIANCE",
@@ -38,7 +39,6 @@ __all__ = [
     "frame_transforms",
     "joint_names",
     "parse_target_frame",
-    "marker_geometry",
     "pose_from_state",
     "R_TOF",
 ]
@@ -110,61 +110,6 @@ class FrameNames:
         return f"/{self.ns}/{name}"
 
 
-def quat_from_matrix(R) -> np.ndarray:
-    """Unit quaternions (x, y, z, w) of rotation matrices (..., 3, 3), w >= 0.
-
-    Shepperd's method: of the four candidate pivots (w, x, y, z) the largest is used, which is
-    stable everywhere.
-    """
-    R = np.asarray(R, dtype=float)
-    flat = R.reshape(-1, 3, 3)
-    out = np.empty((flat.shape[0], 4))
-    for k, m in enumerate(flat.tolist()):
-        out[k] = _quat1(m)
-    return out.reshape(R.shape[:-2] + (4,))
-
-
-def _quat1(m) -> tuple[float, float, float, float]:
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m
-    tr = m00 + m11 + m22
-    if tr >= m00 and tr >= m11 and tr >= m22:
-        s = math.sqrt(max(1.0 + tr, 0.0)) * 2
-        q = ((m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s)
-    elif m00 >= m11 and m00 >= m22:
-        s = math.sqrt(max(1.0 + m00 - m11 - m22, 0.0)) * 2
-        q = (0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s)
-    elif m11 >= m22:
-        s = math.sqrt(max(1.0 - m00 + m11 - m22, 0.0)) * 2
-        q = ((m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s)
-    else:
-        s = math.sqrt(max(1.0 - m00 - m11 + m22, 0.0)) * 2
-        q = ((m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s)
-    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    if not n > 0:  # NaN matrix
-        return (math.nan,) * 4
-    if q[3] < 0:
-        n = -n
-    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
-
-
-def matrix_from_quat(q) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) of quaternions (x, y, z, w) (normalised first)."""
-    q = np.asarray(q, dtype=float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    R = np.empty(q.shape[:-1] + (3, 3))
-    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    R[..., 0, 1] = 2 * (x * y - z * w)
-    R[..., 0, 2] = 2 * (x * z + y * w)
-    R[..., 1, 0] = 2 * (x * y + z * w)
-    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    R[..., 1, 2] = 2 * (y * z - x * w)
-    R[..., 2, 0] = 2 * (x * z - y * w)
-    R[..., 2, 1] = 2 * (y * z + x * w)
-    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
-
-
 def imu_orientation(roll_rad: float, pitch_rad: float) -> np.ndarray:
     """Quaternion (x, y, z, w) of R = Rx(roll) Ry(pitch), yaw 0 (docs/design.md's IMU convention).
 
@@ -205,8 +150,8 @@ def frame_transforms(pose: kin.Pose, names: FrameNames) -> list[tuple[str, np.nd
     p_lo = np.asarray(pose.p_lower, float)
     R_lo = np.asarray(pose.R_lower, float)
     M = p_up.shape[0]
-    q_up = quat_from_matrix(R_up)
-    q_tof = quat_from_matrix(tof_frame_rotation(R_lo))
+    q_up = quaternion_from_matrix(R_up)
+    q_tof = quaternion_from_matrix(tof_frame_rotation(R_lo))
     out = []
     for i in range(M):
         if np.all(np.isfinite(p_up[i])) and np.all(np.isfinite(q_up[i])):
@@ -250,47 +195,6 @@ def parse_target_frame(frame_id: str, names: FrameNames, n_modules: int) -> int 
     if not 1 <= i <= n_modules:
         raise ValueError(f"target frame_id {frame_id!r}: platform {i} outside 1..{n_modules}")
     return i
-
-
-@dataclass
-class MarkerGeometry:
-    """What the RViz/Foxglove scene draws, in the world frame [m].
-
-    Attributes
-    ----------
-    discs : list of (position (3,), quaternion (4,), diameter, thickness)
-        The base and every upper platform.
-    segments : ndarray (N, 2, 3)
-        Actuator j of module i from its lower to its upper attachment point.
-    tip : ndarray (3,)
-    """
-
-    discs: list
-    segments: np.ndarray
-    tip: np.ndarray
-
-
-def marker_geometry(pose: kin.Pose, robot: Robot, disc_thickness_m: float = 0.003,
-                    disc_margin_m: float = 0.008) -> MarkerGeometry | None:
-    """Discs for the platforms, segments for the actuators; None while the pose is unknown."""
-    p_up = np.asarray(pose.p_upper, float)
-    if not np.all(np.isfinite(p_up)):
-        return None
-    R_up = np.asarray(pose.R_upper, float)
-    p_lo = np.asarray(pose.p_lower, float)
-    R_lo = np.asarray(pose.R_lower, float)
-    discs = []
-    segs = []
-    q_up = quat_from_matrix(R_up)
-    q_base = quat_from_matrix(R_lo[0])
-    r0 = robot.modules[0].radius
-    discs.append((p_lo[0], q_base, 2 * (r0 + disc_margin_m), disc_thickness_m))
-    for i, m in enumerate(robot.modules):
-        discs.append((p_up[i], q_up[i], 2 * (m.radius + disc_margin_m), disc_thickness_m))
-        for a in m.angles:
-            pj = m.radius * np.array([math.cos(a), math.sin(a), 0.0])
-            segs.append((p_lo[i] + R_lo[i] @ pj, p_up[i] + R_up[i] @ pj))
-    return MarkerGeometry(discs, np.asarray(segs, float).reshape(-1, 2, 3), np.asarray(pose.p_tip, float))
 
 
 def pose_from_state(robot: Robot, positions_m, normals, lengths_m, tip_m) -> kin.Pose:

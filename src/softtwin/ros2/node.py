@@ -13,7 +13,7 @@ topic                     type                                what
 ``/<ns>/tof_<i>``         sensor_msgs/Range                   each TOF reading [m], frame ``<ns>/tof_i``
 ``/<ns>/imu_<i>``         sensor_msgs/Imu                     roll/pitch as a quaternion, frame
                                                               ``<ns>/platform_i``
-``/<ns>/markers``         visualization_msgs/MarkerArray      platform discs, actuators, tip, target
+``/<ns>/markers``         visualization_msgs/MarkerArray      platform discs, actuators, target
 ``/<ns>/move_status``     std_msgs/String                     JSON: mode, error_m, reason, link
 ========================  ==================================  ============================
 
@@ -44,6 +44,9 @@ from std_srvs.srv import Trigger
 from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import Marker, MarkerArray
 
+from .. import kinematics as kin
+from ..model.rotations import matrix_from_quaternion, quaternion_from_matrix
+from ..viz import scene
 from . import convert as cv
 from .source import Snapshot, Source
 
@@ -99,6 +102,7 @@ class BridgeNode(Node):
             raise ValueError(f"rate {rate_hz} Hz must be within 1..200 Hz")
         self.source = source
         self.robot = source.robot
+        self._geo: tuple | None = None  # (robot, its kinematics.Geometry) of the last markers
         self.names = cv.FrameNames(ns, world_frame or "")
         self.rate_hz = float(rate_hz)
         self._joint_names = cv.joint_names(self.robot)
@@ -229,7 +233,7 @@ class BridgeNode(Node):
             ps.header.stamp = stamp
             ps.header.frame_id = self.names.world
             ps.pose.position.x, ps.pose.position.y, ps.pose.position.z = (float(v) for v in tip)
-            q = cv.quat_from_matrix(np.asarray(pose.R_upper, float)[-1])
+            q = quaternion_from_matrix(np.asarray(pose.R_upper, float)[-1])
             o = ps.pose.orientation
             o.x, o.y, o.z, o.w = (float(v) for v in q)
             self.pub_tip.publish(ps)
@@ -237,12 +241,17 @@ class BridgeNode(Node):
         self.published += 1
 
     def markers(self, snap: Snapshot, stamp) -> MarkerArray:
-        """Platform discs (cylinders), actuators (one line list), tip and target (spheres)."""
+        """Platform discs (cylinders), actuators (one line list), the target (a sphere).
+
+        What is drawn, its sizes and colours: :mod:`softtwin.viz.scene` (the Foxglove scene's).
+        """
         out = MarkerArray()
-        geo = cv.marker_geometry(snap.pose, self.robot)
+        if self._geo is None or self._geo[0] is not self.robot:
+            self._geo = (self.robot, kin.Geometry.of(self.robot))
+        g = scene.scene_geometry(self._geo[1], snap.pose) if snap.pose is not None else None
         world = self.names.world
         ns = self.names.ns
-        if geo is None:
+        if g is None:
             return out
 
         def marker(mtype, mid, sub):
@@ -256,37 +265,30 @@ class BridgeNode(Node):
             m.pose.orientation.w = 1.0
             return m
 
-        for k, (xyz, q, diameter, thickness) in enumerate(geo.discs):
+        for k in range(g.n_discs):
             m = marker(Marker.CYLINDER, k, "platforms")
-            m.pose.position.x, m.pose.position.y, m.pose.position.z = (float(v) for v in xyz)
+            m.pose.position.x, m.pose.position.y, m.pose.position.z = (float(v) for v in g.positions_m[k])
             m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w = (
-                float(v) for v in q)
-            m.scale.x = m.scale.y = float(diameter)
-            m.scale.z = float(thickness)
-            m.color = _color(0.55, 0.57, 0.6, 0.9) if k == 0 else _color(0.85, 0.85, 0.88, 0.9)
+                float(v) for v in g.quaternions[k])
+            m.scale.x = m.scale.y = float(g.diameters_m[k])
+            m.scale.z = scene.DISC_THICKNESS_M
+            m.color = _color(*scene.disc_color(k))
             out.markers.append(m)
         lines = marker(Marker.LINE_LIST, 0, "actuators")
-        lines.scale.x = 0.006
-        busy = snap.valves or ""
-        for j, (a, b) in enumerate(geo.segments):
+        lines.scale.x = scene.ACTUATOR_THICKNESS_M
+        for (a, b), rgba in zip(g.segments_m, scene.actuator_colors(snap.valves or "", g.segments_m.shape[0])):
             lines.points.append(Point(x=float(a[0]), y=float(a[1]), z=float(a[2])))
             lines.points.append(Point(x=float(b[0]), y=float(b[1]), z=float(b[2])))
-            v = busy[j] if j < len(busy) else "-"
-            c = _color(0.9, 0.35, 0.2) if v == "I" else _color(0.2, 0.5, 0.95) if v == "V" else _color(0.95, 0.75, 0.2)
+            c = _color(*rgba)
             lines.colors.extend([c, c])
-        lines.color = _color(0.95, 0.75, 0.2)
+        lines.color = _color(*scene.ACTUATOR_COLORS["-"])
         out.markers.append(lines)
-        tip = marker(Marker.SPHERE, 0, "tip")
-        tip.pose.position.x, tip.pose.position.y, tip.pose.position.z = (float(v) for v in geo.tip)
-        tip.scale.x = tip.scale.y = tip.scale.z = 0.01
-        tip.color = _color(0.9, 0.1, 0.1)
-        out.markers.append(tip)
         tgt = marker(Marker.SPHERE, 0, "target")
         if snap.target is not None:
             xyz = np.asarray(snap.target[1], float)
             tgt.pose.position.x, tgt.pose.position.y, tgt.pose.position.z = (float(v) for v in xyz)
-            tgt.scale.x = tgt.scale.y = tgt.scale.z = 0.008
-            tgt.color = _color(0.1, 0.8, 0.2, 0.8)
+            tgt.scale.x = tgt.scale.y = tgt.scale.z = scene.TARGET_DIAMETER_M
+            tgt.color = _color(*scene.TARGET_COLOR)
         else:
             tgt.action = Marker.DELETE
         out.markers.append(tgt)
@@ -318,8 +320,8 @@ class BridgeNode(Node):
                 if snap.pose is None:
                     return
                 # relative to B_i -> relative to the world
-                R = np.asarray(snap.pose.R_lower, float)[i] @ cv.matrix_from_quat(q)
-                q = cv.quat_from_matrix(R)
+                R = np.asarray(snap.pose.R_lower, float)[i] @ matrix_from_quaternion(q)
+                q = quaternion_from_matrix(R)
             m = Imu()
             m.header.stamp = stamp
             m.header.frame_id = self.names.imu(ev.module)

@@ -93,7 +93,7 @@ _VALVE_CHAR = {CLOSED: p.VALVE_CLOSED, INFLATE: p.VALVE_INFLATING, VENT: p.VALVE
 _U32 = 0xFFFFFFFF
 _NS_PER_MS = 1_000_000
 
-# Fill bookkeeping in integer units, as the firmware does: with VENT_RATIO = a / b, a ms of
+# Fill bookkeeping in integer units, as the firmware does: with VENT_RATIO a / b, a ms of
 # inflation adds a units and a ms of venting removes b (3.5 = 7 / 2: 7 and 2).
 _RATIO = Fraction(p.VENT_RATIO).limit_denominator(100)
 FILL_UNITS_PER_INFLATE_MS = _RATIO.numerator

@@ -3,7 +3,7 @@
 :class:`SimulatedRobot` is what the firmware emulator drives and reads, and what the experiment
 compares the observers with (the "motion capture"):
 
-- **plant**: :class:`softtwin.twin.plant.Plant` (table ``[actuator]`` of the robot), one
+- **plant**: :class:`softtwin.model.actuator.Plant` (table ``[actuator]`` of the robot), one
   actuator per valve pair; the valves are set with :meth:`SimulatedRobot.set_valves` and the
   plant integrates exactly between changes.
 - **ground truth**, richer than any observer's assumption:
@@ -49,8 +49,8 @@ from typing import Sequence
 import numpy as np
 
 from .. import kinematics as kin
+from ..model.actuator import ActuatorParams, Plant, Valve
 from ..robot import Robot
-from .plant import ActuatorParams, Plant, Valve
 from .sensors import TOF_OUT_OF_RANGE_MM, ImuModel, SensorParams, TofModel
 
 __all__ = [
@@ -222,7 +222,7 @@ class SimulatedRobot:
     Attributes
     ----------
     geo : softtwin.kinematics.Geometry
-    plant : softtwin.twin.plant.Plant
+    plant : softtwin.model.actuator.Plant
         Brought up to date lazily: call :meth:`sync` before reading it directly.
     t_s : float [s]
         Time the robot has been stepped to.

@@ -1,4 +1,10 @@
-"""Pneumatic actuator plant of the digital twin, fitted to the real PETER step responses.
+"""The pneumatic actuator model, fitted to the real PETER step responses.
+
+One model for every user: the digital twin simulates it (:class:`softtwin.twin.robot.SimulatedRobot`
+steps a :class:`Plant`), the controller predicts with it (:class:`softtwin.control.ActuatorModel`,
+the feed-forward :func:`pulse_for_elongation`) and the calibration fits it (:func:`replay`,
+``softtwin calibrate``). Its parameters are the robot's TOML table ``[actuator]``
+(:class:`ActuatorParams`).
 
 State-space model (per actuator; arrays shaped ``(n_actuators,)``; SI inside)::
 
