@@ -91,3 +91,16 @@ def test_an_integer_too_large_for_a_float_is_refused_by_name():
     data["modules"][0]["length_max_mm"] = 10 ** 400
     with pytest.raises(RobotError, match=r"modules\[0\].length_max_mm: must be finite, got an integer of 401 digits"):
         robot_from_dict(data, "api")
+
+
+def test_the_sane_ranges_are_the_schema_s():
+    """robot.py and protocol/ws/schema.json state the same bounds (the web client checks drafts
+    with the schema, the server with robot.py)."""
+    import json
+
+    from softtwin.robot import SANE_MM
+
+    schema = json.loads((Path(__file__).resolve().parents[1] / "protocol" / "ws" / "schema.json").read_text())
+    props = {**schema["$defs"]["module"]["properties"], **schema["$defs"]["robot_description"]["properties"]}
+    for key, (lo, hi) in SANE_MM.items():
+        assert (props[key]["minimum"], props[key]["maximum"]) == (lo, hi), key

@@ -51,30 +51,28 @@ LOOP_PERIOD_S = 0.02
 class SensorFeed:
     """Device telemetry -> observer updates, and the validity of every sensor.
 
-    A sensor is invalid when its last frame had a non-OK status, or when it has said nothing for
-    ``stale_s`` (a TOF at 7 Hz: 3.5 periods). The estimate is marked invalid (``valid=False``)
-    while any sensor is; the observer then holds its last values, and the loop stops inflating.
+    The validity rules are the server's (:class:`softtwin.estimation.health.SensorHealth`): a
+    sensor is invalid when its last frame had a non-OK status, when it has been silent longer
+    than its freshness bound, or while the loop has found it frozen (:meth:`mark_frozen`). The
+    estimate is marked invalid (``valid=False``) while any sensor is; the observer then holds
+    its last values, and the loop stops inflating.
 
     Parameters
     ----------
     robot : Robot
     observer : softtwin.observers.Observer, optional
         Default ``make_observer("cc", robot)``.
-    stale_s : float [s]
     """
 
-    def __init__(self, robot: Robot, observer=None, stale_s: float = 0.5):
+    def __init__(self, robot: Robot, observer=None):
+        from .estimation.health import SensorHealth
         from .observers import make_observer
 
         self.robot = robot
         self.observer = observer if observer is not None else make_observer("cc", robot)
         M = robot.n_modules
         self.M = M
-        self.stale_s = float(stale_s)
-        self.tof_ok = np.zeros(M, bool)
-        self.imu_ok = np.zeros(M, bool)
-        self.tof_last = np.full(M, -math.inf)
-        self.imu_last = np.full(M, -math.inf)
+        self.health = SensorHealth(M)
         self._estimate = None
         # the latest OK readings as they came (TOF with its offset), and their sample time:
         # what a new observer is primed with (:meth:`replace_observer`, as the server does)
@@ -91,9 +89,7 @@ class SensorFeed:
             m = s.module - 1
             if not 0 <= m < self.M:
                 return
-            self.tof_last[m] = s.host_t_s
-            self.tof_ok[m] = bool(s.ok and s.distance_m is not None)
-            if self.tof_ok[m]:
+            if self.health.on_tof(m, s.ok, s.distance_m, s.host_t_s):
                 self.tof_raw[m], self.t_raw = s.distance_m, max(self.t_raw, s.t_s)
                 tof = np.full(self.M, np.nan)
                 tof[m] = s.distance_m
@@ -102,9 +98,7 @@ class SensorFeed:
             m = s.module - 1
             if not 0 <= m < self.M:
                 return
-            self.imu_last[m] = s.host_t_s
-            self.imu_ok[m] = bool(s.ok)
-            if self.imu_ok[m]:
+            if self.health.on_imu(m, s.ok, s.roll_rad, s.pitch_rad, s.host_t_s):
                 self.roll_raw[m], self.pitch_raw[m] = s.roll_rad, s.pitch_rad
                 self.t_raw = max(self.t_raw, s.t_s)
                 r = np.full(self.M, np.nan)
@@ -140,9 +134,13 @@ class SensorFeed:
         est = self._estimate
         if est is None:
             return None
-        fresh = (now_s - self.tof_last <= self.stale_s) & (now_s - self.imu_last <= self.stale_s)
-        ok = bool(est.valid and self.tof_ok.all() and self.imu_ok.all() and fresh.all())
+        ok = bool(est.valid and self.health.all_ok(now_s))
         return est if ok == est.valid else replace(est, valid=ok)
+
+    def mark_frozen(self, suspect) -> bool:
+        """The loop stopped a move for a sensor (``MoveStatus.suspect``): that sensor is invalid
+        until its reading changes, as on the server."""
+        return self.health.mark_frozen(suspect)
 
 
 @dataclass(frozen=True)
@@ -346,6 +344,7 @@ class SimSession:
             status = self._update(est)
             if self.now - t0 > self.loop.timeout_s + 5.0:  # the loop must end itself; a guard only
                 status = self.loop.stop("guard: the loop did not end")
+        self.feed.mark_frozen(status.suspect)
         true_err = self.true_error(target_m, platform)
         after = math.nan
         if settle_after_s > 0:

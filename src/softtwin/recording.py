@@ -43,20 +43,15 @@ from typing import Any, Iterator
 
 import numpy as np
 
-# The Foxglove messages are built in softtwin.viz.foxglove (shared with the live view); the three
-# builders stay importable from here for the server.
-from .viz.foxglove import FOXGLOVE_SCHEMAS, foxglove_time, scene_update
-from .viz.foxglove import quaternion as quaternion_from_matrix
+# The Foxglove messages' schemas and builders are in softtwin.viz.foxglove (shared with the live view).
+from .viz.foxglove import FOXGLOVE_SCHEMAS
 
 __all__ = [
     "Recorder",
     "SCHEMAS",
     "TOPICS",
-    "foxglove_time",
-    "quaternion_from_matrix",
     "read_recording",
     "recording_path",
-    "scene_update",
 ]
 
 log = logging.getLogger(__name__)

@@ -287,6 +287,18 @@ def robot_from_dict(data: Mapping[str, Any], source: str = "<robot>") -> Robot:
     return Robot(name.strip(), parsed, tool * MM, params, source)
 
 
+def firmware_mismatch(robot: Robot, info: Any) -> str | None:
+    """Why ``robot`` is not the robot whose firmware sent ``info`` (its ``VER``: ``modules``,
+    ``actuators`` per module); None when they match or ``info`` is None."""
+    if info is None:
+        return None
+    want, have = tuple(robot.actuator_counts), tuple(info.actuators)
+    if want == have:
+        return None
+    return (f"the robot description has {len(want)} modules with {','.join(map(str, want))} actuators, "
+            f"the firmware reports {info.modules} with {','.join(map(str, have))}")
+
+
 def load_robot(path: str | Path) -> Robot:
     """Load and validate a robot description from a TOML file.
 

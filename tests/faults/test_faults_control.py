@@ -112,3 +112,18 @@ def test_f08_a_frozen_sensor_is_marked_invalid_on_the_server_until_its_reading_c
     finally:
         ensure_idle(srv, op)
         op.close()
+
+
+def test_f08_move_sim_marks_a_frozen_imu_invalid_until_it_reads_again(robot):
+    """``softtwin move --sim`` (SimSession) applies the server's rule: the sensor the loop found
+    frozen is invalid until its reading changes (softtwin.estimation.health)."""
+    s = SimSession(robot, seed=2, preroll_s=1.0)
+    s.sim.set_sensor_fault("imu", 2, "freeze")
+    r = s.move(_target(robot, 41))
+    assert not r.reached and r.status.suspect == ("imu", 2), r.status
+    s.run_for(0.2)
+    assert not s.feed.estimate(s.now).valid
+    assert s.move(_target(robot, 42)).start_reason.startswith("sensor invalid")
+    s.sim.set_sensor_fault("imu", 2, None)
+    s.run_for(0.2)
+    assert s.feed.estimate(s.now).valid

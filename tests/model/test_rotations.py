@@ -119,7 +119,7 @@ def test_nan_in_gives_nan_out_without_warnings():
 
 
 def test_the_foxglove_dict_adapter_is_the_same_quaternion():
-    from softtwin.recording import quaternion_from_matrix as as_dict
+    from softtwin.viz.foxglove import quaternion as as_dict
     from softtwin.viz.foxglove import quaternion
 
     R = random_rotations(5, seed=9)

@@ -10,7 +10,9 @@ import time
 import numpy as np
 import pytest
 
-from softtwin.recording import (Recorder, quaternion_from_matrix, read_recording, scene_update)
+from softtwin.recording import Recorder, read_recording
+from softtwin.viz.foxglove import quaternion as quaternion_from_matrix
+from softtwin.viz.foxglove import scene_update
 
 
 def test_a_recording_round_trips_through_the_mcap_reader_with_its_schemas(tmp_path):

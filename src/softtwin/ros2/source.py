@@ -34,7 +34,9 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .. import kinematics as kin
-from ..robot import Robot, robot_from_dict
+from ..estimation.health import SETTLE_AFTER_VENT_S, SensorHealth
+from ..robot import Robot, firmware_mismatch, robot_from_dict
+from ..server.safety import LoopWatchdog
 
 __all__ = ["SensorEvent", "Snapshot", "Source", "LocalSource", "ServerSource", "parse_server_url"]
 
@@ -198,10 +200,11 @@ class LocalSource(Source):
         self._estimate = None
         self._t_offset: float | None = None
         self._obs_last_t = -math.inf
-        self._tof_t = np.full(M, -math.inf)
-        self._imu_t = np.full(M, -math.inf)
-        self._tof_ok = np.zeros(M, bool)
-        self._imu_ok = np.zeros(M, bool)
+        self.health = SensorHealth(M)  # the server's sensor rules (freshness, frozen sensors)
+        self.robot_mismatch: str | None = None
+        self._settle_until = -math.inf  # a move waits for the sensors until then (after an e-stop)
+        self._pending_move: tuple | None = None
+        self.watchdog = LoopWatchdog(self._on_stall, 0.3)
         self._link_state = "connecting"
         self._mode = "idle"
         self._reason = ""
@@ -238,6 +241,7 @@ class LocalSource(Source):
         self.link = SerialLink(port, self.baud, on_telemetry=self._inbox.append,
                                on_state=self._on_link_state, **kw)
         self.guard = GuardedDevice(self.link)
+        self.watchdog.start()
         self._thread.start()
         if not self.link.open(wait_s=timeout_s):
             log.warning("%s: no handshake yet (%s); still trying", port, self.link.last_error or "no answer")
@@ -248,6 +252,7 @@ class LocalSource(Source):
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(2.0)
+        self.watchdog.stop()
         if self.controller is not None and self._mode == "moving":
             try:
                 self.controller.stop("bridge stopped")
@@ -299,10 +304,14 @@ class LocalSource(Source):
         """Clear latched faults (after an e-stop)."""
         if self.guard is None:
             return False, "no link"
+        was = self._estopped
         res = self.guard.reset_faults()
         if res.ok:
             self._reset_t = time.monotonic()
             self._estopped = False
+            if was:  # as the server: the venting ends, the loop starts again from the sensors
+                self.guard.halt("reset after an e-stop")
+                self._settle_until = time.monotonic() + SETTLE_AFTER_VENT_S
             self._commands.put(("reset", None, None))
             return True, "faults cleared"
         return False, f"RESET refused ({res.reason or 'failed'}{': ' + res.detail if res.detail else ''})"
@@ -310,8 +319,17 @@ class LocalSource(Source):
     # --- loop thread ---------------------------------------------------------------------------
     def _on_link_state(self, state: str) -> None:
         self._link_state = state
+        if state == "ready" and self.link is not None:
+            self.robot_mismatch = firmware_mismatch(self.robot, self.link.info)
+            if self.robot_mismatch:
+                log.error("robot mismatch: %s", self.robot_mismatch)
         if state != "ready" and self.guard is not None:
             self.guard.disarm()
+
+    def _on_stall(self, gap: float) -> None:
+        """Watchdog thread: the loop thread is stuck while a move runs: close the valves now."""
+        self.guard.halt(f"bridge loop stalled {gap * 1e3:.0f} ms")
+        self._mode, self._reason = "stopped", f"bridge loop stalled for {gap * 1e3:.0f} ms: valves closed"
 
     def _controller(self):
         if self.controller is None:
@@ -337,6 +355,7 @@ class LocalSource(Source):
                 self._mode, self._reason = "failed", "internal error (see the log)"
 
     def _step(self) -> None:
+        self.watchdog.beat()
         now = time.monotonic()
         self._drain(now)
         est = self._estimate
@@ -348,7 +367,16 @@ class LocalSource(Source):
                 verb, target, platform = self._commands.get_nowait()
             except queue.Empty:
                 break
+            if verb == "move" and now < self._settle_until:
+                self._pending_move = (target, platform)  # after the sensors caught up with the vent
+                continue
+            if verb in ("stop", "estop", "move"):
+                self._pending_move = None  # the latest command wins
             self._command(verb, target, platform, now, est)
+        if self._pending_move is not None and now >= self._settle_until:
+            target, platform = self._pending_move
+            self._pending_move = None
+            self._command("move", target, platform, now, est)
         ctl = self.controller
         if ctl is None and self._link_state == "ready" and self.link.info is not None:
             ctl = self._controller()
@@ -360,9 +388,13 @@ class LocalSource(Source):
                 if status.done:
                     self.guard.disarm()
                     self._mode, self._reason = status.mode, status.reason
+                    if self.health.mark_frozen(status.suspect):
+                        log.warning("sensors marked frozen: IMU %s, TOF %s", self.health.imu_frozen,
+                                    self.health.tof_frozen)
                     log.info("move %s%s", status.mode, f": {status.reason}" if status.reason else "")
             elif not self._estopped:
                 ctl.update(now, est)  # keeps observing at rest: the next move plans at once
+        self.watchdog.armed = self._mode == "moving"
         if self._target is not None and est is not None and np.all(np.isfinite(est.pose.p_tip)):
             k = self.robot.n_modules if self._target[0] is None else self._target[0] - 1
             error = float(np.linalg.norm(est.pose.platform(k) - self._target[1]))
@@ -380,6 +412,9 @@ class LocalSource(Source):
             self._target = (platform, target)
             if self._link_state != "ready":
                 self._mode, self._reason = "failed", "not ready: no link"
+                return
+            if self.robot_mismatch:
+                self._mode, self._reason = "failed", f"not ready: {self.robot_mismatch}"
                 return
             if est is None or not est.valid:
                 self._mode, self._reason = "failed", "not ready: sensors invalid"
@@ -408,13 +443,13 @@ class LocalSource(Source):
             self._mode, self._reason = "stopped", "emergency stop"
         elif verb == "reset":
             self._mode, self._reason = "idle", ""
+            if now < self._settle_until:
+                self.controller = None  # a new loop: the vent went on behind the old one's back
 
     def _valid(self, now: float) -> bool:
         est = self._estimate
         return bool(self._link_state == "ready" and est is not None and est.valid
-                    and self._tof_ok.all() and self._imu_ok.all()
-                    and np.all(now - self._tof_t < 1.0) and np.all(now - self._imu_t < 0.3)
-                    and np.all(np.isfinite(est.pose.p_tip)))
+                    and self.health.all_ok(now) and np.all(np.isfinite(est.pose.p_tip)))
 
     def _drain(self, now: float) -> None:
         from ..link import ImuSample, StatusSample, TofSample
@@ -440,18 +475,14 @@ class LocalSource(Source):
             if not 0 <= i < M:
                 continue
             if isinstance(s, ImuSample):
-                self._imu_ok[i] = s.ok
-                self._imu_t[i] = s.host_t_s
                 self._events.append(SensorEvent("imu", s.module, s.ok, s.host_t_s,
                                                 roll_rad=s.roll_rad, pitch_rad=s.pitch_rad))
-                if s.ok:
+                if self.health.on_imu(i, s.ok, s.roll_rad, s.pitch_rad, s.host_t_s):
                     if roll is None:
                         roll, pitch = np.full(M, np.nan), np.full(M, np.nan)
                     roll[i], pitch[i] = s.roll_rad, s.pitch_rad
             elif isinstance(s, TofSample):
-                self._tof_ok[i] = s.ok
-                self._tof_t[i] = s.host_t_s
-                d = s.distance_m if (s.ok and s.distance_m is not None) else math.nan
+                d = s.distance_m if self.health.on_tof(i, s.ok, s.distance_m, s.host_t_s) else math.nan
                 self._events.append(SensorEvent("tof", s.module, s.ok, s.host_t_s, distance_m=d))
                 if math.isfinite(d):
                     if tof is None:

@@ -39,10 +39,11 @@ import orjson
 
 from .. import __version__
 from .. import kinematics as kin
+from ..estimation.health import SETTLE_AFTER_VENT_S, SensorHealth
 from ..link import CLOSED, CONNECTING, READY, ImuSample, StatusSample, TofSample
 from ..observers import DEFAULT_OBSERVER, OBSERVERS, make_observer
 from ..protocol import Fault
-from ..robot import Robot, RobotError, robot_from_dict
+from ..robot import Robot, RobotError, firmware_mismatch, robot_from_dict
 from .safety import GuardedDevice, LoopWatchdog
 from .session import Client, Lease, TokenBucket, new_session_id, text_frame
 from .validate import OPERATOR_TYPES, MessageError, parse_json, validate_client_message
@@ -264,56 +265,6 @@ class _Move:
     client_id: Any = None  # the operator's id of this move (move.id), echoed in its events
 
 
-#: A move the loop failed as inconsistent on a module whose TOF repeated its reading this many
-#: times in a row: that TOF is marked frozen (not OK, the estimate not valid, no move starts)
-#: until its reading changes; an IMU the loop found frozen likewise.
-TOF_FROZEN_REPEATS = 2
-
-
-@dataclass
-class _Sensors:
-    """Latest sensor readings per module, as the state shows them.
-
-    ``imu_frozen[i]`` / ``tof_frozen[i]``: the reading a sensor was found frozen at (None: not
-    frozen); it counts as invalid until a different reading comes. ``tof_repeats[i]``: how many
-    readings in a row repeated the one before.
-    """
-
-    n: int
-    tof_m: list = field(default_factory=list)
-    tof_ok: list = field(default_factory=list)
-    tof_t: list = field(default_factory=list)
-    roll: list = field(default_factory=list)
-    pitch: list = field(default_factory=list)
-    imu_ok: list = field(default_factory=list)
-    imu_t: list = field(default_factory=list)
-    tof_repeats: list = field(default_factory=list)
-    imu_frozen: list = field(default_factory=list)
-    tof_frozen: list = field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        n = self.n
-        self.tof_m = [None] * n
-        self.tof_ok = [False] * n
-        self.tof_t = [-math.inf] * n
-        self.roll = [None] * n
-        self.pitch = [None] * n
-        self.imu_ok = [False] * n
-        self.imu_t = [-math.inf] * n
-        self.tof_repeats = [0] * n
-        self.imu_frozen = [None] * n
-        self.tof_frozen = [None] * n
-
-    def frozen(self) -> list[int]:
-        """Modules (0-based) with a sensor marked frozen."""
-        return [i for i in range(self.n) if self.imu_frozen[i] is not None or self.tof_frozen[i] is not None]
-
-    def ok_now(self) -> tuple[list, list]:
-        """``(tof_ok, imu_ok)`` per module: the sensor's status is OK and it is not marked frozen."""
-        return ([ok and f is None for ok, f in zip(self.tof_ok, self.tof_frozen)],
-                [ok and f is None for ok, f in zip(self.imu_ok, self.imu_frozen)])
-
-
 class RobotService:
     """The robot, its safety rules and its clients, on one event loop.
 
@@ -379,7 +330,7 @@ class RobotService:
         self._t_offset: float | None = None
         self._obs_last_t = -math.inf
         self._epoch = 0
-        self.sensors = _Sensors(robot.n_modules)
+        self.sensors = SensorHealth(robot.n_modules)
         self.valves = "-" * robot.n_actuators
         self.fw_faults = 0
         self.fills_s: tuple | None = None
@@ -555,7 +506,7 @@ class RobotService:
             self._fed = False
             self.observer.reset(keep_tare=True)  # the same IMUs: a robot bent by now is not "straight"
             self._epoch += 1
-            self.sensors = _Sensors(self.robot.n_modules)
+            self.sensors = SensorHealth(self.robot.n_modules)
             self.estimate = None
             self.valid = self._was_valid = False
             self._check_robot_matches()
@@ -584,16 +535,8 @@ class RobotService:
         self._push_state()
 
     def _check_robot_matches(self) -> None:
-        info = getattr(self.link, "info", None)
-        self.robot_mismatch = None
-        if info is None:
-            return
-        want = tuple(self.robot.actuator_counts)
-        have = tuple(info.actuators)
-        if want != have:
-            self.robot_mismatch = (f"the robot description has {len(want)} modules with "
-                                   f"{','.join(map(str, want))} actuators, the firmware reports "
-                                   f"{info.modules} with {','.join(map(str, have))}")
+        self.robot_mismatch = firmware_mismatch(self.robot, getattr(self.link, "info", None))
+        if self.robot_mismatch:
             log.error("robot mismatch: %s", self.robot_mismatch)
 
     # ================================================================== telemetry (loop)
@@ -631,11 +574,9 @@ class RobotService:
                 i = s.module - 1
                 if not 0 <= i < M:
                     continue
-                s_.imu_ok[i] = s.ok
-                s_.imu_t[i] = s.host_t_s
                 if i == M - 1:
                     cycle_end = True  # the firmware sends STA, then IMU 1..M: a cycle is complete
-                if s.ok:
+                if s_.on_imu(i, s.ok, s.roll_rad, s.pitch_rad, s.host_t_s):
                     if roll is None:
                         roll = np.full(M, np.nan)
                         pitch = np.full(M, np.nan)
@@ -645,10 +586,6 @@ class RobotService:
                         pitch = np.full(M, np.nan)
                     roll[i] = s.roll_rad
                     pitch[i] = s.pitch_rad
-                    s_.roll[i] = s.roll_rad
-                    s_.pitch[i] = s.pitch_rad
-                    if s_.imu_frozen[i] is not None and s_.imu_frozen[i] != (s.roll_rad, s.pitch_rad):
-                        s_.imu_frozen[i] = None  # it moves again
                 sensor_data = True
                 if rec:
                     raw.append(s)
@@ -656,13 +593,7 @@ class RobotService:
                 i = s.module - 1
                 if not 0 <= i < M:
                     continue
-                s_.tof_ok[i] = s.ok
-                s_.tof_t[i] = s.host_t_s
-                prev, s_.tof_m[i] = s_.tof_m[i], s.distance_m if s.ok else None
-                if s.ok and s.distance_m is not None:
-                    s_.tof_repeats[i] = s_.tof_repeats[i] + 1 if s.distance_m == prev else 0
-                    if s_.tof_frozen[i] is not None and s.distance_m != s_.tof_frozen[i]:
-                        s_.tof_frozen[i] = None
+                if s_.on_tof(i, s.ok, s.distance_m, s.host_t_s):
                     tof = np.full(M, np.nan)
                     tof[i] = s.distance_m
                     self._observe(t_obs, tof, None, None, estimate=False)
@@ -758,31 +689,19 @@ class RobotService:
         now = time.monotonic()
         s = self.sensors
         est = self.estimate
-        tof_fresh = 1.0  # the firmware reports a silent TOF as TIMEOUT after 0.42 s itself
-        imu_fresh = 0.5  # 25 telemetry periods at 50 Hz
-        tof_ok, imu_ok = s.ok_now()
         taring = self.observer.taring
         if taring != self._taring:
             self._taring = taring
             if not taring:
                 log.info("IMU calibration pose taken (the first %.1f s of telemetry at rest)", self.config.tare_s)
         ok = (self.link_state == READY and est is not None and est.valid and not taring
-              and all(tof_ok) and all(imu_ok)
-              and all(now - t < tof_fresh for t in s.tof_t) and all(now - t < imu_fresh for t in s.imu_t)
-              and bool(np.all(np.isfinite(est.pose.p_tip))))
+              and s.all_ok(now) and bool(np.all(np.isfinite(est.pose.p_tip))))
         self.valid = ok
         if self._was_valid and not ok and self.link_state == READY:
-            frozen = s.frozen()
-            bad = [i + 1 for i in range(self.robot.n_modules)
-                   if not (tof_ok[i] and imu_ok[i] and now - s.tof_t[i] < tof_fresh
-                           and now - s.imu_t[i] < imu_fresh)]
+            bad = s.bad_modules(now)
             log.warning("sensors invalid: %s", [(i + 1, s.tof_ok[i], s.imu_ok[i], round(now - s.tof_t[i], 3),
                                                  round(now - s.imu_t[i], 3)) for i in range(self.robot.n_modules)])
-            msg = f"sensors invalid on module(s) {', '.join(map(str, bad)) or '?'}"
-            if frozen:
-                msg += (" (frozen: " + ", ".join(
-                    f"{'IMU' if s.imu_frozen[i] is not None else 'TOF'} {i + 1}" for i in frozen)
-                        + "; valid again when its reading changes)")
+            msg = s.describe(now) or "the estimate is not valid"
             if self.move is not None:
                 self._end_move("stopped", "sensor_invalid", msg + ": move stopped, valves closed")
             else:
@@ -1035,7 +954,7 @@ class RobotService:
                     "fw_t_s": s.t_s, "t_s": t_obs, "host_t_s": host, "seq": s.seq})
 
     def _record_estimate(self, est) -> None:
-        from ..recording import foxglove_time, quaternion_from_matrix, scene_update
+        from ..viz.foxglove import frame_transforms, scene_update, tip_pose
 
         pose = est.pose
         finite = bool(np.all(np.isfinite(pose.p_upper)))
@@ -1057,22 +976,13 @@ class RobotService:
                 log.debug("truth unavailable", exc_info=True)
         if not finite:
             return
-        ts = foxglove_time(t_ns)
-        M = self.robot.n_modules
-        frames = [(f"platform_{i + 1}", pose.p_upper[i], pose.R_upper[i]) for i in range(M)]
-        frames.append(("tip", pose.p_tip, pose.R_upper[M - 1]))
-        for name, p, R in frames:
-            self._record("/tf", {"timestamp": ts, "parent_frame_id": "world", "child_frame_id": name,
-                                 "translation": {"x": p[0], "y": p[1], "z": p[2]},
-                                 "rotation": quaternion_from_matrix(R)}, t_ns)
-        q = quaternion_from_matrix(pose.R_upper[M - 1])
-        self._record("/tip_pose", {"timestamp": ts, "frame_id": "world",
-                              "pose": {"position": {"x": pose.p_tip[0], "y": pose.p_tip[1], "z": pose.p_tip[2]},
-                                       "orientation": q}}, t_ns)
+        for tf in frame_transforms(pose, t_ns):
+            self._record("/tf", tf, t_ns)
+        self._record("/tip_pose", tip_pose(pose, t_ns), t_ns)
         self._scene_n = getattr(self, "_scene_n", 0) + 1
         if self._scene_n % 5 == 1:  # the scene at about 10 Hz
             target = self.target.position if self.target is not None else None
-            self._record("/scene", scene_update(self.geo, pose, t_ns, target), t_ns)
+            self._record("/scene", scene_update(self.geo, pose, t_ns, target, self.valves), t_ns)
 
     def _on_command(self, verb: str, args: tuple, result, t: float) -> None:
         """Any thread: a command went to the robot."""
@@ -1386,11 +1296,6 @@ class RobotService:
             self._schedule_ik()  # latest set_target wins
 
     # --- move -------------------------------------------------------------------------------
-    #: After a reset that ended an e-stop's venting, a move waits this long [s] before its loop
-    #: takes the sensors' word for where the robot is (the TOF filter catches up with the vent
-    #: in 2-3 samples at 7 Hz: the loop's own lag_s, 0.35 s, and a margin).
-    SETTLE_AFTER_ESTOP_S = 0.5
-
     async def _move_request(self, c: Client, msg: dict, mine: int) -> None:
         async with self._cmd_lock:
             wait = self._settle_until - time.monotonic()
@@ -1558,19 +1463,10 @@ class RobotService:
             self._end_move("stopped", "stopped", st.reason or st.mode, data=data)
 
     def _mark_frozen(self, suspect) -> None:
-        """After the loop stopped a move for a sensor (``MoveStatus.suspect``): an IMU it found
-        frozen, or the TOF of a module it found inconsistent that has repeated its reading
-        ``TOF_FROZEN_REPEATS`` times, is marked frozen at its reading (invalid until the reading
-        changes)."""
+        """After the loop stopped a move for a sensor (``MoveStatus.suspect``): that sensor is
+        marked frozen (:meth:`SensorHealth.mark_frozen`), invalid until its reading changes."""
         s = self.sensors
-        if suspect is None or not 0 < suspect[1] <= s.n:
-            return
-        kind, i = suspect[0], suspect[1] - 1
-        if kind == "imu" and s.roll[i] is not None:
-            s.imu_frozen[i] = (s.roll[i], s.pitch[i])
-        elif kind == "module" and s.tof_m[i] is not None and s.tof_repeats[i] >= TOF_FROZEN_REPEATS:
-            s.tof_frozen[i] = s.tof_m[i]
-        if s.frozen():
+        if s.mark_frozen(suspect):
             log.warning("sensors marked frozen: IMU %s, TOF %s", s.imu_frozen, s.tof_frozen)
             self._update_validity()
 
@@ -1741,7 +1637,7 @@ class RobotService:
                 # with a loop that has learned nothing from before the e-stop
                 await self.loop.run_in_executor(self._safety_pool, self.guard.halt, "reset after an e-stop")
                 self.controller = self.controller_factory(self.robot, self.guard, getattr(self.link, "info", None))
-                self._settle_until = time.monotonic() + self.SETTLE_AFTER_ESTOP_S
+                self._settle_until = time.monotonic() + SETTLE_AFTER_VENT_S
             if self.mode in ("estop", "stopped"):
                 self.mode = "idle"
             self._event("reset", "faults cleared" + (" (emergency stop released: valves closed, "
@@ -1809,7 +1705,7 @@ class RobotService:
         s = self.sensors
         M = self.robot.n_modules
         if len(s.tof_m) != M:
-            self.sensors = _Sensors(M)
+            self.sensors = SensorHealth(M)
             self.estimate = None
             return
         f = lambda v: np.nan if v is None else v  # noqa: E731

@@ -22,6 +22,8 @@ import json
 import math
 from typing import Any
 
+from ..robot import SANE_MM
+
 __all__ = [
     "CLIENT_TYPES",
     "SERVER_TYPES",
@@ -211,6 +213,13 @@ def _vec3(c: _Checker, key: str, code: str) -> None:
             c.fail(f"{key}[{i}]", f"must be within +-{NUMBER_MAX:g} mm, got {_magnitude(x)}", code)
 
 
+def _in_range(c: _Checker, where: str, v: Any, key: str) -> None:
+    """The schema's (and robot.py's) sane range of a geometric value [mm]."""
+    lo, hi = SANE_MM[key]
+    if _too_large(v) or not lo <= v <= hi:
+        c.fail(where, f"{_magnitude(v)} mm is outside the sane range {lo:g}..{hi:g} mm", "invalid_geometry")
+
+
 def _robot(c: _Checker) -> None:
     """The schema's robot_description (robot_from_dict checks the rest, naming the key)."""
     robot = c.msg["robot"]
@@ -225,8 +234,10 @@ def _robot(c: _Checker) -> None:
         c.fail("robot.name", f"must be a string, got {_kind(name)}", g)
     if not 1 <= len(name) <= 80:
         c.fail("robot.name", f"must have 1..80 characters, got {len(name)}", g)
-    if "tool_offset_mm" in robot and not is_number(robot["tool_offset_mm"]):
-        c.fail("robot.tool_offset_mm", f"must be a number, got {_kind(robot['tool_offset_mm'])}", g)
+    if "tool_offset_mm" in robot:
+        if not is_number(robot["tool_offset_mm"]):
+            c.fail("robot.tool_offset_mm", f"must be a number, got {_kind(robot['tool_offset_mm'])}", g)
+        _in_range(c, "robot.tool_offset_mm", robot["tool_offset_mm"], "tool_offset_mm")
     for table in ("actuator", "sensors", "twin"):
         if table in robot and not isinstance(robot[table], dict):
             c.fail(f"robot.{table}", f"must be an object, got {_kind(robot[table])}", g)
@@ -248,15 +259,15 @@ def _robot(c: _Checker) -> None:
         n = m["actuators"]
         if not is_integer(n) or not 3 <= n <= 32:
             c.fail(f"{where}.actuators", f"must be an integer 3..32, got {n!r}", g)
-        for key, lo, strict in (("radius_mm", 0.0, True), ("platform_height_mm", 0.0, False),
-                                ("length_min_mm", 0.0, True), ("length_max_mm", 0.0, True)):
+        for key in ("radius_mm", "platform_height_mm", "length_min_mm", "length_max_mm"):
             v = m[key]
             if not is_number(v):
                 c.fail(f"{where}.{key}", f"must be a number, got {_kind(v)}", g)
-            if (strict and not v > lo) or (not strict and not v >= lo):
-                c.fail(f"{where}.{key}", f"must be {'>' if strict else '>='} {lo:g}, got {v!r}", g)
-        if "tof_offset_mm" in m and not is_number(m["tof_offset_mm"]):
-            c.fail(f"{where}.tof_offset_mm", f"must be a number, got {_kind(m['tof_offset_mm'])}", g)
+            _in_range(c, f"{where}.{key}", v, key)
+        if "tof_offset_mm" in m:
+            if not is_number(m["tof_offset_mm"]):
+                c.fail(f"{where}.tof_offset_mm", f"must be a number, got {_kind(m['tof_offset_mm'])}", g)
+            _in_range(c, f"{where}.tof_offset_mm", m["tof_offset_mm"], "tof_offset_mm")
         if "imu_frame" in m and m["imu_frame"] not in ("world", "parent"):
             c.fail(f"{where}.imu_frame", f"must be world or parent, got {m['imu_frame']!r}", g)
 
