@@ -9,7 +9,8 @@ NODE ?= node
 DIST := ../src/softtwin/web_dist
 STAMP := node_modules/.package-lock.json
 E2E := e2e/desktop.test.mjs e2e/xr.test.mjs e2e/perf.test.mjs
-SRC := $(shell find src -type f) index.html vite.config.ts tsconfig.json package.json
+# the page embeds the WebSocket schema (src/validate.ts checks the geometry draft with it)
+SRC := $(shell find src -type f) index.html vite.config.ts tsconfig.json package.json ../protocol/ws/schema.json
 
 .PHONY: build test unit e2e typecheck dev clean
 

@@ -12,7 +12,8 @@ export default defineConfig({
     sourcemap: false,
     chunkSizeWarningLimit: 1200,
   },
-  server: { host: '127.0.0.1' },
+  // the page imports protocol/ws/schema.json (validate.ts): the dev server may serve it
+  server: { host: '127.0.0.1', fs: { allow: ['.', '../protocol'] } },
   test: {
     include: ['tests/unit/**/*.test.ts'],
     environment: 'node',

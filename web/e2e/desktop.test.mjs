@@ -27,8 +27,8 @@ describe('desktop: blank page to a reached target', () => {
 
   it('opens the URL the server printed and connects with its token', async () => {
     await page.goto(server.url);
-    await waitFor(page, () => window.__softtwin?.app.connStatus === 'open' && !!window.__softtwin.app.robot && !!window.__softtwin.app.latest, null, { what: 'connected, robot and first state' });
-    const s = await app(() => ({ step: window.__softtwin.app.step, state: window.__softtwin.app.sm.state, you: window.__softtwin.app.lease.you, search: location.search }));
+    await waitFor(page, () => window.__softtwin?.app.session.link === 'open' && !!window.__softtwin.app.session.robot && !!window.__softtwin.app.session.latest, null, { what: 'connected, robot and first state' });
+    const s = await app(() => ({ step: document.querySelector('#steps').dataset.step, state: window.__softtwin.app.sm.state, you: window.__softtwin.app.session.lease.you, search: location.search }));
     assert.equal(s.state, 0);
     assert.equal(s.step, 'generate');
     assert.equal(s.you, true, 'the first operator gets the lease');
@@ -41,20 +41,20 @@ describe('desktop: blank page to a reached target', () => {
 
   it('State 0: edits the geometry (add / remove a module, change a limit)', async () => {
     await page.click('#g-add');
-    assert.equal(await app(() => window.__softtwin.app.draft.modules.length), 3);
+    assert.equal(await app(() => window.__softtwin.app.session.draft.robot.modules.length), 3);
     await page.click('#g-remove');
-    assert.equal(await app(() => window.__softtwin.app.draft.modules.length), 2);
+    assert.equal(await app(() => window.__softtwin.app.session.draft.robot.modules.length), 2);
     await page.fill('[data-module="1"][data-key="length_max_mm"]', '59');
     await page.press('[data-module="1"][data-key="length_max_mm"]', 'Tab');
-    assert.equal(await app(() => window.__softtwin.app.draft.modules[1].length_max_mm), 59);
+    assert.equal(await app(() => window.__softtwin.app.session.draft.robot.modules[1].length_max_mm), 59);
     assert.equal(await page.textContent('#g-generate'), 'Apply & Generate');
   });
 
   it('Generate: sends set_geometry, the server answers with a new revision, State 1', async () => {
-    const rev0 = await app(() => window.__softtwin.app.revision);
+    const rev0 = await app(() => window.__softtwin.app.session.revision);
     await page.click('#g-generate');
     await waitFor(page, () => window.__softtwin.app.sm.state === 1, null, { what: 'State 1' });
-    const r = await app(() => ({ rev: window.__softtwin.app.revision, max: window.__softtwin.app.robot.modules[1].length_max_mm, vis: window.__softtwin.app.hologram.group.visible }));
+    const r = await app(() => ({ rev: window.__softtwin.app.session.revision, max: window.__softtwin.app.session.robot.modules[1].length_max_mm, vis: window.__softtwin.app.stage.hologram.group.visible }));
     assert.ok(r.rev > rev0, 'a new revision');
     assert.equal(r.max, 59);
     assert.equal(r.vis, true);
@@ -64,18 +64,18 @@ describe('desktop: blank page to a reached target', () => {
   });
 
   it('State 1: drag (the transform gizmo is attached), then Lock: State 2', async () => {
-    assert.equal(await app(() => window.__softtwin.app.transform.object?.name), 'placement');
+    assert.equal(await app(() => window.__softtwin.app.stage.transform.object?.name), 'placement');
     await page.click('#btn-lock');
     await waitFor(page, () => window.__softtwin.app.sm.state === 2, null, { what: 'State 2' });
-    assert.equal(await app(() => window.__softtwin.app.transform.object ?? null), null);
-    assert.equal(await app(() => window.__softtwin.app.step), 'select');
+    assert.equal(await app(() => window.__softtwin.app.stage.transform.object ?? null), null);
+    assert.equal(await app(() => document.querySelector('#steps').dataset.step), 'select');
   });
 
   it('selects the tip by clicking it on the hologram', async () => {
     const p = await app(() => {
       const a = window.__softtwin.app;
-      const v = a.hologram.platformWorldPosition(null).project(a.camera);
-      const r = a.renderer.domElement.getBoundingClientRect();
+      const v = a.stage.hologram.platformWorldPosition(null).project(a.stage.camera);
+      const r = a.stage.renderer.domElement.getBoundingClientRect();
       return { x: r.left + ((v.x + 1) / 2) * r.width, y: r.top + ((1 - v.y) / 2) * r.height };
     });
     await page.mouse.click(p.x, p.y);
@@ -93,8 +93,8 @@ describe('desktop: blank page to a reached target', () => {
     // a goal about 12 mm away that the robot can reach: a point of the tip's workspace (FK of lengths within the limits)
     const goal = await app(() => {
       const a = window.__softtwin.app;
-      const here = a.observedPlatformPosition(null);
-      const ws = a.workspace[a.robot.modules.length];
+      const here = a.observedPosition(null);
+      const ws = a.workspace[a.session.robot.modules.length];
       let best = null;
       for (let k = 0; k < ws.length; k += 3) {
         const p = [ws[k], ws[k + 1], ws[k + 2]];
@@ -109,10 +109,10 @@ describe('desktop: blank page to a reached target', () => {
       await page.press(`#n-${i}`, 'Tab');
     }
     await waitFor(page, (g) => {
-      const t = window.__softtwin.app.latest?.target;
+      const t = window.__softtwin.app.session.latest?.target;
       return t && t.position_mm.every((v, i) => Math.abs(v - g[i]) < 0.01) && t.lengths_mm?.length > 0;
     }, goal, { what: 'the IK preview of the target' });
-    const t = await app(() => ({ target: window.__softtwin.app.target, tg: window.__softtwin.app.latest.target, ghost: window.__softtwin.app.ghost.group.visible, step: window.__softtwin.app.step }));
+    const t = await app(() => ({ target: window.__softtwin.app.target.value, tg: window.__softtwin.app.session.latest.target, ghost: window.__softtwin.app.stage.ghost.group.visible, step: document.querySelector('#steps').dataset.step }));
     assert.deepEqual(t.target, goal);
     assert.equal(t.tg.reachable, true, `reachable: ${JSON.stringify(t.tg)}`);
     assert.equal(t.ghost, true, 'the ghost shows the target pose');
@@ -140,13 +140,13 @@ describe('desktop: blank page to a reached target', () => {
     await page.keyboard.press('m');
     await waitFor(page, () => window.__softtwin.app.sm.state === 3 || window.__softtwin.app.sm.lastMoveEnd, null, { timeout: 3000, what: 'State 3' });
     await until(() => frames.sent.some((f) => f.m.type === 'move' && f.t >= tm), { what: 'move sent' }).catch(async (e) => {
-      console.log('# sent:', JSON.stringify(frames.sent.filter((f) => f.m.type !== 'heartbeat')), tm, await app(() => JSON.stringify({ sm: window.__softtwin.app.sm, log: window.__softtwin.app.log.slice(-5) })));
+      console.log('# sent:', JSON.stringify(frames.sent.filter((f) => f.m.type !== 'heartbeat')), tm, await app(() => JSON.stringify({ sm: window.__softtwin.app.sm, log: window.__softtwin.app.session.log.slice(-5) })));
       throw e;
     });
-    await waitFor(page, () => window.__softtwin.app.log.some((l) => l.text.startsWith('move_started')), null, { timeout: 5000, what: 'move_started' });
+    await waitFor(page, () => window.__softtwin.app.session.log.some((l) => l.text.startsWith('move_started')), null, { timeout: 5000, what: 'move_started' });
     if (await app(() => window.__softtwin.app.sm.state === 3)) await shot(page, 'web-3-moving');
     await waitFor(page, () => window.__softtwin.app.sm.state === 2, null, { timeout: 60000, what: 'the end of the move' });
-    const end = await app(() => ({ end: window.__softtwin.app.sm.lastMoveEnd, err: window.__softtwin.app.latest.error_mm, ev: window.__softtwin.app.lastEvent, log: window.__softtwin.app.log.slice(-6).map((l) => l.text) }));
+    const end = await app(() => ({ end: window.__softtwin.app.sm.lastMoveEnd, err: window.__softtwin.app.session.latest.error_mm, ev: window.__softtwin.app.session.lastEvent, log: window.__softtwin.app.session.log.slice(-6).map((l) => l.text) }));
     console.log(`# move ended: ${JSON.stringify(end)}`);
     assert.equal(end.end, 'reached', JSON.stringify(end));
     const errMm = end.ev?.data?.error_mm ?? end.err;
@@ -161,7 +161,7 @@ describe('desktop: blank page to a reached target', () => {
   it('replays the last move on the hologram', async () => {
     assert.ok(await app(() => window.__softtwin.app.recorder.last.length >= 2), 'the move was recorded');
     await page.click('#btn-replay');
-    assert.ok(await app(() => window.__softtwin.app.player !== null || window.__softtwin.app.log.some((l) => l.text.startsWith('replaying'))), 'replay started');
+    assert.ok(await app(() => window.__softtwin.app.player !== null || window.__softtwin.app.session.log.some((l) => l.text.startsWith('replaying'))), 'replay started');
     await shot(page, 'web-5-replay');
     await waitFor(page, () => window.__softtwin.app.player === null, null, { timeout: 60000, what: 'the end of the replay' });
     assert.equal(await page.isVisible('#replay-badge'), false);
@@ -169,31 +169,31 @@ describe('desktop: blank page to a reached target', () => {
 
   it('e-stop (Space) in any state: every actuator vents, then reset', async () => {
     await page.keyboard.press('Space');
-    await waitFor(page, () => window.__softtwin.app.latest?.mode === 'estop', null, { timeout: 5000, what: 'mode estop' });
+    await waitFor(page, () => window.__softtwin.app.session.latest?.mode === 'estop', null, { timeout: 5000, what: 'mode estop' });
     await until(() => frames.sent.some((f) => f.m.type === 'estop'), { what: 'estop sent' });
     await waitFor(page, () => document.querySelector('#btn-move').disabled, null, { timeout: 3000, what: 'Move disabled while the e-stop is latched' });
     assert.match(await page.textContent('#hint'), /Emergency stop latched/);
     await shot(page, 'web-6-estop');
     await page.click('#btn-reset');
-    await waitFor(page, () => window.__softtwin.app.latest?.mode !== 'estop', null, { timeout: 8000, what: 'reset' });
+    await waitFor(page, () => window.__softtwin.app.session.latest?.mode !== 'estop', null, { timeout: 8000, what: 'reset' });
     await waitFor(page, () => !document.querySelector('#btn-move').disabled, null, { timeout: 3000, what: 'Move enabled again' });
   });
 
   it('chooses another observer (set_observer)', async () => {
-    const obs = await app(() => ({ all: window.__softtwin.app.welcome.observers, cur: window.__softtwin.app.latest.observer }));
+    const obs = await app(() => ({ all: window.__softtwin.app.session.welcome.observers, cur: window.__softtwin.app.session.latest.observer }));
     const other = obs.all.find((o) => o !== obs.cur);
     assert.ok(other, `the server offers several observers: ${obs.all}`);
     await page.selectOption('#observer', other);
-    await waitFor(page, (o) => window.__softtwin.app.latest?.observer === o, other, { timeout: 5000, what: `observer ${other}` });
+    await waitFor(page, (o) => window.__softtwin.app.session.latest?.observer === o, other, { timeout: 5000, what: `observer ${other}` });
     await page.selectOption('#observer', obs.cur);
-    await waitFor(page, (o) => window.__softtwin.app.latest?.observer === o, obs.cur, { timeout: 5000, what: `observer ${obs.cur}` });
+    await waitFor(page, (o) => window.__softtwin.app.session.latest?.observer === o, obs.cur, { timeout: 5000, what: `observer ${obs.cur}` });
   });
 
   it('a second client is a viewer: it watches, cannot move', async () => {
     const p2 = await browser.context.newPage();
     await p2.goto(`${server.origin}/?token=${server.token}`);
-    await waitFor(p2, () => window.__softtwin?.app.sm.connected && !!window.__softtwin.app.latest, null, { what: 'viewer connected' });
-    const v = await p2.evaluate(() => ({ you: window.__softtwin.app.lease.you, pill: document.querySelector('#lease-pill').textContent }));
+    await waitFor(p2, () => window.__softtwin?.app.sm.connected && !!window.__softtwin.app.session.latest, null, { what: 'viewer connected' });
+    const v = await p2.evaluate(() => ({ you: window.__softtwin.app.session.lease.you, pill: document.querySelector('#lease-pill').textContent }));
     assert.equal(v.you, false);
     assert.match(v.pill, /watching/);
     await p2.selectOption('#platform', 'tip').catch(() => undefined); // State 0 for the viewer: nothing to select
@@ -215,7 +215,7 @@ describe('desktop: blank page to a reached target', () => {
 
   it('connection lost: the UI says so and reconnects with backoff; no move resumes', async () => {
     await server.stop();
-    await waitFor(page, () => window.__softtwin.app.connStatus === 'reconnecting', null, { timeout: 8000, what: 'reconnecting' });
+    await waitFor(page, () => window.__softtwin.app.session.link === 'reconnecting', null, { timeout: 8000, what: 'reconnecting' });
     const s = await app(() => ({ state: window.__softtwin.app.sm.state, connected: window.__softtwin.app.sm.connected, pill: document.querySelector('#conn-pill').textContent }));
     assert.equal(s.connected, false);
     assert.match(s.pill, /reconnecting/);

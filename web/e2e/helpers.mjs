@@ -17,7 +17,7 @@ export async function waitFor(page, fn, arg, { timeout = 15000, what = String(fn
   }
   const dbg = await page.evaluate(() => {
     const a = window.__softtwin?.app;
-    return a ? { state: a.sm, conn: a.connStatus, mode: a.latest?.mode, log: a.log.slice(-8).map((l) => l.text) } : 'no app';
+    return a ? { state: a.sm, conn: a.session.link, mode: a.session.latest?.mode, log: a.session.log.slice(-8).map((l) => l.text) } : 'no app';
   }).catch(() => 'page gone');
   throw new Error(`timed out after ${timeout} ms waiting for ${what}: last ${JSON.stringify(last)}; app ${JSON.stringify(dbg)}`);
 }

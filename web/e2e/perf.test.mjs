@@ -26,7 +26,7 @@ describe('performance: 9 modules', () => {
 
   it('draws a 9-module robot, each state in the next frame; reports fps and JS time per frame', async () => {
     await page.goto(server.url);
-    await waitFor(page, () => window.__softtwin?.app.robot?.modules.length === 9 && !!window.__softtwin.app.latest, null, { timeout: 20000, what: '9-module robot' });
+    await waitFor(page, () => window.__softtwin?.app.session.robot?.modules.length === 9 && !!window.__softtwin.app.session.latest, null, { timeout: 20000, what: '9-module robot' });
     await page.click('#btn-generate');
     await page.click('#btn-lock');
     await page.selectOption('#platform', 'tip');
@@ -50,7 +50,7 @@ describe('performance: 9 modules', () => {
       // per-frame JS time: App keeps the last 120 frames (update + render call)
       const st = a.stats;
       return {
-        modules: a.robot.modules.length, actuators: a.robot.modules.reduce((s, m) => s + m.actuators, 0),
+        modules: a.session.robot.modules.length, actuators: a.session.robot.modules.reduce((s, m) => s + m.actuators, 0),
         frames: ts.length, seconds: (ts[ts.length - 1] - ts[0]) / 1000,
         fps: (ts.length - 1) / ((ts[ts.length - 1] - ts[0]) / 1000),
         frameIntervalMedianMs: gaps[Math.floor(gaps.length / 2)], frameIntervalP95Ms: gaps[Math.floor(gaps.length * 0.95)],
@@ -58,10 +58,10 @@ describe('performance: 9 modules', () => {
         statesReceived: st.statesReceived - s0.rx, statesDrawn: st.statesDrawn - s0.drawn,
         stateLatencyMeanMs: lat.reduce((x, y) => x + y, 0) / Math.max(1, lat.length), stateLatencyMaxMs: st.stateLatencyMaxMs,
         viewport: [innerWidth, innerHeight], pixelRatio: devicePixelRatio, renderer: (() => {
-          const gl = a.renderer.getContext();
+          const gl = a.stage.renderer.getContext();
           const ext = gl.getExtension('WEBGL_debug_renderer_info');
           return ext ? gl.getParameter(ext.UNMASKED_RENDERER_WEBGL) : gl.getParameter(gl.RENDERER);
-        })(), drawCalls: a.renderer.info.render.calls, triangles: a.renderer.info.render.triangles, fms,
+        })(), drawCalls: a.stage.renderer.info.render.calls, triangles: a.stage.renderer.info.render.triangles, fms,
       };
     }, 5000);
     delete r.fms;
@@ -70,8 +70,8 @@ describe('performance: 9 modules', () => {
       const a = window.__softtwin.app;
       const time = (fn, n) => { const t0 = performance.now(); for (let i = 0; i < n; i++) fn(); return (performance.now() - t0) / n; };
       return {
-        applyStateMs: time(() => a.hologram.applyPose(a.observedPose()), 300),
-        renderCallMs: time(() => a.renderer.render(a.scene, a.camera), 30),
+        applyStateMs: time(() => a.stage.hologram.applyPose(a.observedPose()), 300),
+        renderCallMs: time(() => a.stage.renderer.render(a.stage.scene, a.stage.camera), 30),
         domUiMs: time(() => window.__softtwin.ui.render(), 100),
       };
     });

@@ -61,11 +61,11 @@ describe('XR (iwer, Meta Quest 3 emulation, immersive-ar)', () => {
 
   it('finds immersive-ar and starts the session from the Enter AR button', async () => {
     await page.goto(server.url);
-    await waitFor(page, () => window.__softtwin?.app.connStatus === 'open' && window.__softtwin.xr.support?.mode === 'immersive-ar', null, { what: 'connected + AR supported' });
+    await waitFor(page, () => window.__softtwin?.app.session.link === 'open' && window.__softtwin.xr.support?.mode === 'immersive-ar', null, { what: 'connected + AR supported' });
     assert.equal(await page.textContent('#btn-xr'), 'Enter AR');
     await page.click('#btn-xr');
     await waitFor(page, () => window.__softtwin.xr.presenting && window.__softtwin.xr.xrFrames > 10, null, { timeout: 20000, what: 'XR frames' });
-    const s = await app(() => ({ mode: window.__softtwin.xr.mode, blend: window.__softtwin.xr.blendMode, presenting: window.__softtwin.app.renderer.xr.isPresenting }));
+    const s = await app(() => ({ mode: window.__softtwin.xr.mode, blend: window.__softtwin.xr.blendMode, presenting: window.__softtwin.app.stage.renderer.xr.isPresenting }));
     assert.equal(s.mode, 'immersive-ar');
     assert.equal(s.presenting, true);
   });
@@ -75,9 +75,9 @@ describe('XR (iwer, Meta Quest 3 emulation, immersive-ar)', () => {
     await waitFor(page, () => window.__softtwin.app.sm.state === 1, null, { what: 'State 1 from the XR menu' });
     const v = await app(() => {
       const a = window.__softtwin.app;
-      const cam = a.renderer.xr.getCamera();
-      const ndc = a.hologram.platformWorldPosition(1).project(cam.cameras[0] ?? cam);
-      return { visible: a.hologram.group.visible, ndc: [ndc.x, ndc.y, ndc.z], frames: window.__softtwin.xr.xrFrames, calls: a.renderer.info.render.calls };
+      const cam = a.stage.renderer.xr.getCamera();
+      const ndc = a.stage.hologram.platformWorldPosition(1).project(cam.cameras[0] ?? cam);
+      return { visible: a.stage.hologram.group.visible, ndc: [ndc.x, ndc.y, ndc.z], frames: window.__softtwin.xr.xrFrames, calls: a.stage.renderer.info.render.calls };
     });
     assert.equal(v.visible, true);
     assert.ok(Math.abs(v.ndc[0]) < 1 && Math.abs(v.ndc[1]) < 1 && v.ndc[2] < 1, `the hologram is in the left eye's view: ${v.ndc}`);
@@ -86,7 +86,7 @@ describe('XR (iwer, Meta Quest 3 emulation, immersive-ar)', () => {
   });
 
   it('squeeze grabs the hologram (State 1) and moves it with the controller', async () => {
-    const before = await app(() => window.__softtwin.app.placement.position.toArray());
+    const before = await app(() => window.__softtwin.app.stage.placement.position.toArray());
     await app(async (p) => {
       const d = window.__iwer;
       await d.remote.dispatch('look_at', { device: 'controller-right', target: { x: p[0], y: p[1] + 0.05, z: p[2] }, moveToDistance: 0.3 });
@@ -102,10 +102,10 @@ describe('XR (iwer, Meta Quest 3 emulation, immersive-ar)', () => {
     await page.waitForTimeout(300);
     await app(() => window.__iwer.controllers.right.updateButtonValue('squeeze', 0));
     await waitFor(page, () => !window.__softtwin.xr.hands.some((h) => h.grabbing), null, { timeout: 5000, what: 'release' });
-    const afterPos = await app(() => window.__softtwin.app.placement.position.toArray());
+    const afterPos = await app(() => window.__softtwin.app.stage.placement.position.toArray());
     const moved = Math.hypot(...afterPos.map((v, i) => v - before[i]));
     assert.ok(moved > 0.01, `the hologram moved ${moved} m`);
-    const upright = await app(() => { const q = window.__softtwin.app.placement.quaternion; return Math.abs(q.x) < 1e-6 && Math.abs(q.z) < 1e-6; });
+    const upright = await app(() => { const q = window.__softtwin.app.stage.placement.quaternion; return Math.abs(q.x) < 1e-6 && Math.abs(q.z) < 1e-6; });
     assert.ok(upright, 'released upright (yaw only)');
   });
 
@@ -120,15 +120,15 @@ describe('XR (iwer, Meta Quest 3 emulation, immersive-ar)', () => {
     await waitFor(page, () => window.__softtwin.app.sm.targetSet, null, { what: 'target set by the slider' });
     // one evaluation: a later state may clear the preview again while the server recomputes it
     const tg = await waitFor(page, () => {
-      const t = window.__softtwin.app.latest?.target;
-      return t?.lengths_mm?.length > 0 ? { slider: window.__softtwin.app.target, server: t } : null;
+      const t = window.__softtwin.app.session.latest?.target;
+      return t?.lengths_mm?.length > 0 ? { slider: window.__softtwin.app.target.value, server: t } : null;
     }, null, { what: 'IK preview' });
     assert.equal(tg.server.reachable, true, JSON.stringify(tg));
     await shot(page, 'web-xr-2-target');
     const nMoves = frames.sent.filter((f) => f.m.type === 'move').length;
     await press('control:move');
     await until(() => frames.sent.filter((f) => f.m.type === 'move').length > nMoves, { what: 'move sent from the XR button' });
-    await waitFor(page, () => window.__softtwin.app.log.some((l) => l.text.startsWith('move_started')), null, { timeout: 8000, what: 'move_started' });
+    await waitFor(page, () => window.__softtwin.app.session.log.some((l) => l.text.startsWith('move_started')), null, { timeout: 8000, what: 'move_started' });
     assert.equal(await app(() => window.__softtwin.xr.lastSelect), 'move');
     await shot(page, 'web-xr-3-moving');
   });
@@ -153,7 +153,7 @@ describe('XR (iwer, Meta Quest 3 emulation, immersive-ar)', () => {
     await waitFor(p2, () => window.__softtwin.xr.presenting && window.__softtwin.xr.xrFrames > 3, null, { timeout: 20000, what: 'VR session frames' });
     const r = await p2.evaluate(() => {
       const a = window.__softtwin.app;
-      return { mode: window.__softtwin.xr.mode, blend: window.__softtwin.xr.blendMode, alpha: a.renderer.getClearAlpha(), bg: a.scene.background, grid: a.grid.visible };
+      return { mode: window.__softtwin.xr.mode, blend: window.__softtwin.xr.blendMode, alpha: a.stage.renderer.getClearAlpha(), bg: a.stage.scene.background, grid: a.stage.grid.visible };
     });
     assert.deepEqual({ mode: r.mode, blend: r.blend, alpha: r.alpha, bg: r.bg, grid: r.grid }, { mode: 'immersive-vr', blend: 'additive', alpha: 0, bg: null, grid: false });
     await p2.evaluate(() => window.__softtwin.xr.exit());
@@ -163,7 +163,7 @@ describe('XR (iwer, Meta Quest 3 emulation, immersive-ar)', () => {
 
   it('the XR e-stop', async () => {
     await press('control:estop');
-    await waitFor(page, () => window.__softtwin.app.latest?.mode === 'estop', null, { timeout: 5000, what: 'estop' });
+    await waitFor(page, () => window.__softtwin.app.session.latest?.mode === 'estop', null, { timeout: 5000, what: 'estop' });
     await app(() => window.__softtwin.xr.exit());
     await waitFor(page, () => !window.__softtwin.xr.presenting, null, { what: 'session ended' });
     assert.deepEqual(errors, []);

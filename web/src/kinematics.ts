@@ -10,7 +10,8 @@
  *    I = (1 - cos theta) / theta^2;
  *  - B_{i+1} = U_i moved d_i along U_i's z axis; the tip = U_N moved tool_offset along its z.
  *
- * No three.js here: geometry.ts converts the results for the renderer.
+ * No three.js here: geometry.ts converts the results for the renderer. The unit tests check it
+ * against protocol/kinematics/vectors.json, written from the server's own fk_lengths.
  */
 import type { Mat3, Vec3 } from './geometry';
 

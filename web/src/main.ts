@@ -1,6 +1,7 @@
 /** Entry point: the scene, the HTML UI, XR, the keyboard, and the connection from the page URL. */
 import './style.css';
 import { App } from './app';
+import { State } from './stateMachine';
 import { DomUI } from './ui/dom';
 import { XRManager } from './xr/xrSession';
 
@@ -25,7 +26,7 @@ window.addEventListener('keydown', (e) => {
   } else if (!typing && (e.key === 'm' || e.key === 'M') && !e.ctrlKey && !e.metaKey && !e.altKey) {
     e.preventDefault();
     app.move();
-  } else if (!typing && app.sm.state === 1 && (e.key === 'r' || e.key === 't')) {
+  } else if (!typing && app.sm.state === State.Place && (e.key === 'r' || e.key === 't')) {
     app.setTransformMode(e.key === 'r' ? 'rotate' : 'translate');
   }
 }, { capture: true });

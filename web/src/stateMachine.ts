@@ -16,20 +16,43 @@
  * connected again. Pure: `transition(s, event)` returns a new snapshot, no side effects.
  */
 
-export type StateId = 0 | 1 | 2 | 3;
+/** The paper's four states; the values are the paper's numbers (shown as "State 0" ... "State 3"). */
+export enum State {
+  /** connected: configure the robot's geometric parameters */
+  Configure = 0,
+  /** a virtual robot is generated: drag and rotate it freely */
+  Place = 1,
+  /** locked: select a platform and set its target */
+  Locked = 2,
+  /** moving under closed loop until within tolerance */
+  Moving = 3,
+}
 
-export const STATE_NAMES: Record<StateId, string> = {
-  0: 'State 0: configure',
-  1: 'State 1: place the robot',
-  2: 'State 2: locked, set a target',
-  3: 'State 3: moving',
+export const STATE_NAMES: Record<State, string> = {
+  [State.Configure]: 'State 0: configure',
+  [State.Place]: 'State 1: place the robot',
+  [State.Locked]: 'State 2: locked, set a target',
+  [State.Moving]: 'State 3: moving',
 };
+
+/** What the log says on entering a state. */
+export const STATE_ENTERED: Record<State, string> = {
+  [State.Configure]: 'State 0',
+  [State.Place]: 'State 1: robot generated, drag it into place',
+  [State.Locked]: 'State 2: locked',
+  [State.Moving]: 'State 3: moving',
+};
+
+/** A virtual robot exists (States 1, 2, 3): the hologram is shown. */
+export const generated = (s: State): boolean => s !== State.Configure;
+/** The hologram is locked in place (States 2, 3): platforms, targets and the workspace are shown. */
+export const locked = (s: State): boolean => s === State.Locked || s === State.Moving;
 
 /** `null` selects the tip; a number 1..M an upper platform. */
 export type PlatformSel = number | null;
 
 export interface Snapshot {
-  state: StateId;
+  state: State;
   connected: boolean;
   /** we hold the operator lease */
   operator: boolean;
@@ -62,7 +85,7 @@ export type Event =
   | { type: 'estop' };
 
 export const INITIAL: Snapshot = {
-  state: 0,
+  state: State.Configure,
   connected: false,
   operator: false,
   selected: false,
@@ -76,21 +99,21 @@ export const INITIAL: Snapshot = {
 export function can(s: Snapshot, type: Event['type']): boolean {
   switch (type) {
     case 'generate':
-      return s.state === 0 && s.connected;
+      return s.state === State.Configure && s.connected;
     case 'lock':
-      return s.state === 1;
+      return s.state === State.Place;
     case 'unlock':
-      return s.state === 2;
+      return s.state === State.Locked;
     case 'edit_geometry':
-      return s.state === 1 || s.state === 2;
+      return s.state === State.Place || s.state === State.Locked;
     case 'select':
     case 'target_set':
-      return s.state === 2;
+      return s.state === State.Locked;
     case 'move':
-      return s.state === 2 && s.connected && s.operator && s.selected && s.targetSet;
+      return s.state === State.Locked && s.connected && s.operator && s.selected && s.targetSet;
     case 'move_started':
     case 'move_ended':
-      return s.state === 3;
+      return s.state === State.Moving;
     default:
       return true;
   }
@@ -102,19 +125,19 @@ export function transition(s: Snapshot, e: Event): Snapshot {
       return { ...s, connected: true, operator: e.operator };
     case 'disconnected':
       // a move never survives a lost connection, and is never resumed by itself
-      if (s.state === 3) return { ...s, connected: false, state: 2, movePending: false, lastMoveEnd: 'disconnected' };
+      if (s.state === State.Moving) return { ...s, connected: false, state: State.Locked, movePending: false, lastMoveEnd: 'disconnected' };
       return { ...s, connected: false };
     case 'lease':
-      if (!e.operator && s.state === 3) return { ...s, operator: false, state: 2, movePending: false, lastMoveEnd: 'lost' };
+      if (!e.operator && s.state === State.Moving) return { ...s, operator: false, state: State.Locked, movePending: false, lastMoveEnd: 'lost' };
       return { ...s, operator: e.operator };
     case 'generate':
-      return can(s, 'generate') ? { ...s, state: 1 } : s;
+      return can(s, 'generate') ? { ...s, state: State.Place } : s;
     case 'lock':
-      return can(s, 'lock') ? { ...s, state: 2 } : s;
+      return can(s, 'lock') ? { ...s, state: State.Locked } : s;
     case 'unlock':
-      return can(s, 'unlock') ? { ...s, state: 1 } : s;
+      return can(s, 'unlock') ? { ...s, state: State.Place } : s;
     case 'edit_geometry':
-      return can(s, 'edit_geometry') ? { ...s, state: 0, selected: false, platform: null, targetSet: false } : s;
+      return can(s, 'edit_geometry') ? { ...s, state: State.Configure, selected: false, platform: null, targetSet: false } : s;
     case 'select':
       if (!can(s, 'select')) return s;
       if (s.selected && s.platform === e.platform) return s;
@@ -122,13 +145,13 @@ export function transition(s: Snapshot, e: Event): Snapshot {
     case 'target_set':
       return can(s, 'target_set') && s.selected ? { ...s, targetSet: true } : s;
     case 'move':
-      return can(s, 'move') ? { ...s, state: 3, movePending: true, lastMoveEnd: null } : s;
+      return can(s, 'move') ? { ...s, state: State.Moving, movePending: true, lastMoveEnd: null } : s;
     case 'move_started':
-      return s.state === 3 ? { ...s, movePending: false } : s;
+      return s.state === State.Moving ? { ...s, movePending: false } : s;
     case 'move_ended':
-      return s.state === 3 ? { ...s, state: 2, movePending: false, lastMoveEnd: e.reason } : s;
+      return s.state === State.Moving ? { ...s, state: State.Locked, movePending: false, lastMoveEnd: e.reason } : s;
     case 'estop':
-      return s.state === 3 ? { ...s, state: 2, movePending: false, lastMoveEnd: 'estop' } : s;
+      return s.state === State.Moving ? { ...s, state: State.Locked, movePending: false, lastMoveEnd: 'estop' } : s;
   }
 }
 
@@ -144,10 +167,10 @@ export const STEPS: { id: Step; label: string }[] = [
 
 /** The next thing the user should do (the step indicator). */
 export function currentStep(s: Snapshot): Step {
-  if (s.state === 3) return 'moving';
-  if (!s.connected && s.state === 0) return 'connect';
-  if (s.state === 0) return 'generate';
-  if (s.state === 1) return 'lock';
+  if (s.state === State.Moving) return 'moving';
+  if (!s.connected && s.state === State.Configure) return 'connect';
+  if (s.state === State.Configure) return 'generate';
+  if (s.state === State.Place) return 'lock';
   if (!s.selected) return 'select';
   if (!s.targetSet) return 'target';
   return 'move';

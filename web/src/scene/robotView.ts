@@ -23,7 +23,8 @@ export function elongationColor(e: number, out = new Color()): Color {
   return out.setHSL((1 - t) * (120 / 360), 0.85, 0.5);
 }
 
-const PLATFORM_THICKNESS_MM = 3;
+/** Thickness of the drawn platform plates [mm]; an upper plate lies above its frame, a lower one below (their centres half of it along the normal). */
+export const PLATFORM_THICKNESS_MM = 3;
 const UP = new Vector3(0, 1, 0);
 
 export class RobotView {

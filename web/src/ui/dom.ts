@@ -1,11 +1,14 @@
 /**
  * The desktop / phone UI in HTML: the step indicator, the paper's menu (connect, toggle sliders,
  * edit geometric parameters, drag, lock), the sliders and the move button, the e-stop, the lease,
- * the observer, replay, status and messages. Everything it does goes through App's actions.
+ * the observer, replay, status and messages. It shows `app.session` (with the selectors of
+ * session.ts) and everything it does goes through the app's actions.
  */
 import type { App } from '../app';
 import type { ModuleDescription } from '../kinematics';
-import { STATE_NAMES, STEPS, stepIndex } from '../stateMachine';
+import * as P from '../protocol';
+import { canMove, hint, isOperator, platformNames, stepOf, targetUnreachable } from '../session';
+import { STATE_NAMES, STEPS, State, locked, stepIndex } from '../stateMachine';
 import type { XRSupport } from '../support';
 
 const $ = <T extends HTMLElement = HTMLElement>(root: ParentNode, sel: string) => root.querySelector(sel) as T;
@@ -45,7 +48,7 @@ export class DomUI {
     const d = $<HTMLDialogElement>(this.root, '#connect-dialog');
     $<HTMLInputElement>(d, '#cd-address').value = this.app.serverAddress || location.host;
     $<HTMLInputElement>(d, '#cd-token').value = this.app.token;
-    $<HTMLSelectElement>(d, '#cd-role').value = this.app.role;
+    $<HTMLSelectElement>(d, '#cd-role').value = this.app.session.role;
     if (!d.open) d.showModal();
     $<HTMLInputElement>(d, this.app.token ? '#cd-address' : '#cd-token').focus();
   }
@@ -56,27 +59,27 @@ export class DomUI {
     on('#estop', () => app.estop());
     on('#btn-connect', () => this.openConnectDialog());
     on('#btn-generate', () => app.generate());
-    on('#btn-lock', () => app.lock());
-    on('#btn-drag', () => app.drag());
-    on('#btn-geometry', () => app.editGeometry());
+    on('#btn-lock', () => app.user({ type: 'lock' }));
+    on('#btn-drag', () => app.user({ type: 'unlock' }));
+    on('#btn-geometry', () => app.user({ type: 'edit_geometry' }));
     on('#btn-sliders', () => app.toggleSliders());
     on('#btn-workspace', () => app.toggleWorkspace());
-    on('#btn-take', () => app.takeControl());
-    on('#btn-release', () => app.releaseControl());
+    on('#btn-take', () => app.send(P.lease('acquire')));
+    on('#btn-release', () => app.send(P.lease('release')));
     on('#btn-replay', () => (app.player ? app.stopReplay() : app.replay()));
-    on('#btn-reset', () => app.resetFaults());
+    on('#btn-reset', () => app.send(P.reset()));
     on('#btn-xr', () => this.hooks.enterXR());
     on('#btn-move', () => app.move());
-    on('#btn-stop', () => app.stop());
+    on('#btn-stop', () => app.send(P.stop()));
     on('#btn-closest', () => app.useClosest());
     on('#btn-translate', () => app.setTransformMode('translate'));
     on('#btn-rotate', () => app.setTransformMode('rotate'));
-    on('#g-add', () => app.addModule());
-    on('#g-remove', () => app.removeModule());
-    on('#g-revert', () => app.revertDraft());
+    on('#g-add', () => app.editDraft({ kind: 'add' }));
+    on('#g-remove', () => app.editDraft({ kind: 'remove', module: -1 }));
+    on('#g-revert', () => app.editDraft({ kind: 'revert' }));
     on('#g-apply', () => app.applyGeometry());
     on('#g-generate', () => app.generate());
-    $<HTMLSelectElement>(r, '#observer').addEventListener('change', (e) => app.setObserver((e.target as HTMLSelectElement).value));
+    $<HTMLSelectElement>(r, '#observer').addEventListener('change', (e) => app.send(P.setObserver((e.target as HTMLSelectElement).value)));
     $<HTMLSelectElement>(r, '#platform').addEventListener('change', (e) => {
       const v = (e.target as HTMLSelectElement).value;
       app.selectPlatform(v === 'tip' ? null : Number(v));
@@ -112,65 +115,67 @@ export class DomUI {
     $(r, '#g-table').addEventListener('change', (e) => {
       const t = e.target as HTMLInputElement;
       const i = Number(t.dataset.module), key = t.dataset.key as keyof ModuleDescription;
-      if (key) app.setDraftModule(i, key, Number(t.value));
+      if (key) app.editDraft({ kind: 'set', module: i, key, value: Number(t.value) });
     });
     $(r, '#g-table').addEventListener('click', (e) => {
       const t = e.target as HTMLElement;
-      if (t.dataset.remove) app.removeModule(Number(t.dataset.remove));
+      if (t.dataset.remove) app.editDraft({ kind: 'remove', module: Number(t.dataset.remove) });
     });
   }
 
   render(): void {
-    const r = this.root, app = this.app, sm = app.sm;
+    const r = this.root, app = this.app, ses = app.session, sm = ses.machine;
     const s = sm.state;
-    const st = app.latest;
+    const st = ses.latest;
+    const operator = isOperator(ses), lease = ses.lease, draft = ses.draft;
     // steps
-    const cur = stepIndex(app.step);
+    const next = stepOf(ses);
+    const cur = stepIndex(next);
+    $(r, '#steps').dataset.step = next;
     r.querySelectorAll<HTMLLIElement>('#steps li').forEach((li, i) => {
       li.classList.toggle('done', i < cur);
       li.classList.toggle('current', i === cur);
     });
     $(r, '#state-name').textContent = STATE_NAMES[s];
     $(r, '#state-name').dataset.state = String(s);
-    $(r, '#hint').textContent = app.hint;
+    $(r, '#hint').textContent = hint(ses);
     // connection + lease
     const cp = $(r, '#conn-pill');
     const connText: Record<string, string> = {
       idle: 'not connected', connecting: 'connecting...', open: 'connected', reconnecting: 'connection lost: reconnecting...',
       unauthorized: 'token refused', closed: 'disconnected',
     };
-    cp.textContent = connText[app.connStatus] ?? app.connStatus;
-    cp.title = app.connDetail;
-    cp.className = `pill ${app.connStatus === 'open' ? 'ok' : app.connStatus === 'reconnecting' || app.connStatus === 'connecting' ? 'warn' : 'error'}`;
+    cp.textContent = connText[ses.link] ?? ses.link;
+    cp.title = ses.linkDetail;
+    cp.className = `pill ${ses.link === 'open' ? 'ok' : ses.link === 'reconnecting' || ses.link === 'connecting' ? 'warn' : 'error'}`;
     const lp = $(r, '#lease-pill');
-    const me = app.welcome?.session;
-    lp.textContent = !sm.connected ? 'lease: -' : app.lease.you ? 'you operate' : app.lease.holder ? `watching (${app.lease.holder} operates)` : 'watching (control is free)';
-    lp.className = `pill ${app.lease.you ? 'ok' : 'warn'}`;
+    const me = ses.welcome?.session;
+    lp.textContent = !sm.connected ? 'lease: -' : lease.you ? 'you operate' : lease.holder ? `watching (${lease.holder} operates)` : 'watching (control is free)';
+    lp.className = `pill ${lease.you ? 'ok' : 'warn'}`;
     lp.title = me ? `your session: ${me}` : '';
     // menu
-    const next = app.step;
     setBtn(r, '#btn-connect', true, next === 'connect', sm.connected ? 'Connection...' : 'Connect...');
-    setBtn(r, '#btn-generate', s === 0 && sm.connected && !app.pendingGenerate, next === 'generate');
-    setBtn(r, '#btn-lock', s === 1, next === 'lock');
-    setBtn(r, '#btn-drag', s === 2, false);
-    setBtn(r, '#btn-geometry', s === 1 || s === 2, false);
+    setBtn(r, '#btn-generate', s === State.Configure && sm.connected && !draft.pendingGenerate, next === 'generate');
+    setBtn(r, '#btn-lock', s === State.Place, next === 'lock');
+    setBtn(r, '#btn-drag', s === State.Locked, false);
+    setBtn(r, '#btn-geometry', s === State.Place || s === State.Locked, false);
     const sl = $(r, '#btn-sliders');
     sl.textContent = `Sliders: ${app.slidersVisible ? 'on' : 'off'}`;
     sl.classList.toggle('on', app.slidersVisible);
     const wsb = $(r, '#btn-workspace');
     wsb.textContent = `Workspace: ${app.workspaceVisible ? 'on' : 'off'}`;
     wsb.classList.toggle('on', app.workspaceVisible);
-    $(r, '#drag-tools').classList.toggle('hidden', s !== 1);
-    $(r, '#btn-translate').classList.toggle('on', app.transform.mode === 'translate');
-    $(r, '#btn-rotate').classList.toggle('on', app.transform.mode === 'rotate');
-    setBtn(r, '#btn-take', sm.connected && !app.lease.you, false);
-    setBtn(r, '#btn-release', sm.connected && app.lease.you && s !== 3, false);
+    $(r, '#drag-tools').classList.toggle('hidden', s !== State.Place);
+    $(r, '#btn-translate').classList.toggle('on', app.stage.transform.mode === 'translate');
+    $(r, '#btn-rotate').classList.toggle('on', app.stage.transform.mode === 'rotate');
+    setBtn(r, '#btn-take', sm.connected && !lease.you, false);
+    setBtn(r, '#btn-release', sm.connected && lease.you && s !== State.Moving, false);
     const rp = $<HTMLButtonElement>(r, '#btn-replay');
-    rp.disabled = s === 3 || (app.recorder.last.length < 2 && !app.player);
+    rp.disabled = s === State.Moving || (app.recorder.last.length < 2 && !app.player);
     rp.textContent = app.player ? 'Stop replay' : `Replay last move${app.recorder.last.length >= 2 ? ` (${app.recorder.duration.toFixed(1)} s)` : ''}`;
     $(r, '#replay-badge').classList.toggle('hidden', !app.player);
     const faulty = st?.mode === 'estop' || (st?.faults?.length ?? 0) > 0;
-    setBtn(r, '#btn-reset', sm.connected && app.lease.you && faulty, faulty && app.lease.you);
+    setBtn(r, '#btn-reset', sm.connected && lease.you && faulty, faulty && lease.you);
     // XR
     const xs = this.hooks.xrSupport();
     const xb = $<HTMLButtonElement>(r, '#btn-xr');
@@ -180,57 +185,60 @@ export class DomUI {
     xm.textContent = xs ? xs.message : 'checking WebXR...';
     xm.className = xs && xs.mode !== 'immersive-ar' ? 'warn' : '';
     // observer
-    const obs = app.welcome?.observers ?? [];
-    const cur_obs = st?.observer ?? app.welcome?.observer ?? '';
-    const osig = obs.join(',') + '|' + cur_obs + '|' + app.lease.you;
+    const obs = ses.welcome?.observers ?? [];
+    const cur_obs = st?.observer ?? ses.welcome?.observer ?? '';
+    const osig = obs.join(',') + '|' + cur_obs + '|' + lease.you;
     if (osig !== this.observerSig) {
       this.observerSig = osig;
       const sel = $<HTMLSelectElement>(r, '#observer');
       sel.innerHTML = obs.map((o) => `<option value="${esc(o)}">${esc(o)}</option>`).join('');
       sel.value = cur_obs;
-      sel.disabled = !app.lease.you;
+      sel.disabled = !lease.you;
     }
     // geometry editor (State 0)
     const gp = $(r, '#geometry');
-    gp.classList.toggle('hidden', s !== 0 || !app.draft);
-    if (s === 0 && app.draft) this.renderGeometry();
+    gp.classList.toggle('hidden', s !== State.Configure || !draft.robot);
+    if (s === State.Configure && draft.robot) this.renderGeometry();
     // control panel: platform, sliders, move
     const cpnl = $(r, '#control');
-    cpnl.classList.toggle('hidden', s < 2);
-    const psig = app.platformNames().map((p) => p.label).join(',');
+    cpnl.classList.toggle('hidden', !locked(s));
+    const names = platformNames(ses.robot);
+    const psig = names.map((p) => p.label).join(',');
     const psel = $<HTMLSelectElement>(r, '#platform');
     if (psig !== this.platformSig) {
       this.platformSig = psig;
       psel.innerHTML = `<option value="" disabled>select a platform...</option>` +
-        app.platformNames().map((p) => `<option value="${p.value ?? 'tip'}">${p.label}</option>`).join('');
+        names.map((p) => `<option value="${p.value ?? 'tip'}">${p.label}</option>`).join('');
     }
     psel.value = sm.selected ? String(sm.platform ?? 'tip') : '';
-    psel.disabled = s !== 2;
+    psel.disabled = s !== State.Locked;
     psel.classList.toggle('next', next === 'select');
     const sliders = $(r, '#sliders');
     sliders.classList.toggle('hidden', !app.slidersVisible || !sm.selected);
     for (const axis of [0, 1, 2] as const) {
       const input = $<HTMLInputElement>(r, `#s-${axis}`);
-      input.min = app.sliderRange.min[axis].toFixed(1);
-      input.max = app.sliderRange.max[axis].toFixed(1);
-      input.disabled = s !== 2 || !app.lease.you;
-      if (!this.sliderDragging) input.value = String(app.target[axis]);
-      $(r, `#o-${axis}`).textContent = `${f1(app.target[axis])} mm`;
+      const target = app.target.value, range = app.target.range;
+      input.min = range.min[axis].toFixed(1);
+      input.max = range.max[axis].toFixed(1);
+      input.disabled = s !== State.Locked || !lease.you;
+      if (!this.sliderDragging) input.value = String(target[axis]);
+      $(r, `#o-${axis}`).textContent = `${f1(target[axis])} mm`;
       const num = $<HTMLInputElement>(r, `#n-${axis}`);
-      if (document.activeElement !== num) num.value = String(app.target[axis]);
+      if (document.activeElement !== num) num.value = String(target[axis]);
       num.disabled = input.disabled;
     }
-    setBtn(r, '#btn-move', app.canMove, next === 'move' && app.canMove);
-    $(r, '#btn-move').textContent = s === 3 ? (sm.movePending ? 'Move requested...' : 'Moving...') : 'Move (M)';
-    $(r, '#btn-closest').classList.toggle('hidden', !(app.targetUnreachable && s === 2 && app.operator));
-    setBtn(r, '#btn-stop', app.operator && (s === 3 || st?.mode === 'moving'), false);
+    const movable = canMove(ses);
+    setBtn(r, '#btn-move', movable, next === 'move' && movable);
+    $(r, '#btn-move').textContent = s === State.Moving ? (sm.movePending ? 'Move requested...' : 'Moving...') : 'Move (M)';
+    $(r, '#btn-closest').classList.toggle('hidden', !(targetUnreachable(ses) && s === State.Locked && operator));
+    setBtn(r, '#btn-stop', operator && (s === State.Moving || st?.mode === 'moving'), false);
     // readout
     const tg = st?.target;
     const err = st?.error_mm;
-    const here = app.observedPlatformPosition(sm.platform);
+    const here = app.observedPosition(sm.platform);
     $(r, '#readout').innerHTML = [
       `<div>observed: <b>${here ? here.map(f1).join(', ') : '-'}</b> mm</div>`,
-      `<div>target: <b>${app.target.map(f1).join(', ')}</b> mm</div>`,
+      `<div>target: <b>${app.target.value.map(f1).join(', ')}</b> mm</div>`,
       `<div>error: <b id="error-mm" class="${err != null && err <= 3 ? 'good' : ''}">${err != null ? err.toFixed(1) : app.localError()?.toFixed(1) ?? '-'}</b> mm (tolerance 3 mm)</div>`,
       tg ? `<div>IK preview: <b class="${tg.reachable ? 'good' : 'bad'}" id="reachable">${tg.reachable ? 'reachable' : 'unreachable'}</b>${!tg.reachable && tg.closest_mm ? ` (closest ${tg.closest_mm.map(f1).join(', ')})` : ''}</div>` : '',
       sm.lastMoveEnd ? `<div>last move: <b id="last-move" class="${sm.lastMoveEnd === 'reached' ? 'good' : 'bad'}">${sm.lastMoveEnd}</b></div>` : '',
@@ -252,16 +260,19 @@ export class DomUI {
     $(r, '#st-faults').textContent = st?.faults?.length ? `faults: ${st.faults.join(', ')}` : 'no faults';
     $(r, '#st-faults').className = `pill ${st?.faults?.length ? 'error' : ''}`;
     }
-    const lsig = app.log.length + '|' + (app.log[app.log.length - 1]?.t ?? 0);
+    const log = ses.log;
+    const lsig = log.length + '|' + (log[log.length - 1]?.t ?? 0);
     if (lsig !== this.logSig) {
       this.logSig = lsig;
-      $(r, '#log').innerHTML = app.log.slice(-6).reverse().map((l) => `<div class="${l.level}">${new Date(l.t).toLocaleTimeString()} ${esc(l.text)}</div>`).join('');
+      // log times are on the page's monotonic clock
+      $(r, '#log').innerHTML = log.slice(-6).reverse().map((l) => `<div class="${l.level}">${new Date(performance.timeOrigin + l.t).toLocaleTimeString()} ${esc(l.text)}</div>`).join('');
     }
   }
 
   private renderGeometry(): void {
-    const app = this.app, d = app.draft!;
-    const sig = JSON.stringify(d) + app.geometryError + app.draftDirty + app.operator + app.pendingGenerate;
+    const app = this.app, ses = app.session, draft = ses.draft, d = draft.robot!;
+    const operator = isOperator(ses);
+    const sig = JSON.stringify(d) + draft.serverError + draft.dirty + operator + draft.pendingGenerate;
     if (sig === this.geometrySig) return;
     this.geometrySig = sig;
     const focused = document.activeElement as HTMLInputElement | null;
@@ -280,17 +291,17 @@ export class DomUI {
         el.focus();
       }
     }
-    const problems = app.draftProblems();
-    const errs = [...problems, ...(app.geometryError ? [`server: ${app.geometryError}`] : [])];
+    const problems = draft.problems;
+    const errs = [...problems, ...(draft.serverError ? [`server: ${draft.serverError}`] : [])];
     $(this.root, '#g-errors').innerHTML = errs.map((e) => `<div>${esc(e)}</div>`).join('');
-    $(this.root, '#g-state').textContent = app.pendingGenerate ? 'sending...' : app.draftDirty ? (app.operator ? 'edited (not applied yet)' : 'edited: only the operator can apply') : `in force (revision ${app.revision})`;
-    ($(this.root, '#g-apply') as HTMLButtonElement).disabled = !app.draftDirty || !app.operator || problems.length > 0;
-    ($(this.root, '#g-revert') as HTMLButtonElement).disabled = !app.draftDirty;
+    $(this.root, '#g-state').textContent = draft.pendingGenerate ? 'sending...' : draft.dirty ? (operator ? 'edited (not applied yet)' : 'edited: only the operator can apply') : `in force (revision ${ses.revision})`;
+    ($(this.root, '#g-apply') as HTMLButtonElement).disabled = !draft.dirty || !operator || problems.length > 0;
+    ($(this.root, '#g-revert') as HTMLButtonElement).disabled = !draft.dirty;
     ($(this.root, '#g-remove') as HTMLButtonElement).disabled = d.modules.length <= 1;
     const gen = $(this.root, '#g-generate') as HTMLButtonElement;
-    gen.disabled = problems.length > 0 || !app.sm.connected || app.pendingGenerate;
-    gen.textContent = app.draftDirty && app.operator ? 'Apply & Generate' : 'Generate';
-    gen.classList.toggle('next', app.step === 'generate');
+    gen.disabled = problems.length > 0 || !ses.machine.connected || draft.pendingGenerate;
+    gen.textContent = draft.dirty && operator ? 'Apply & Generate' : 'Generate';
+    gen.classList.toggle('next', stepOf(ses) === 'generate');
   }
 }
 

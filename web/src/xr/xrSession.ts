@@ -12,6 +12,7 @@ import {
 } from 'three';
 import { XRHandModelFactory } from 'three/examples/jsm/webxr/XRHandModelFactory.js';
 import type { App } from '../app';
+import { State, locked } from '../stateMachine';
 import { rayLine } from '../scene/extras';
 import { detectXR, type XRSupport } from '../support';
 import { buildControlPanel, buildMenuPanel } from './menus';
@@ -49,7 +50,8 @@ export class XRManager {
   private placed = false;
   private hitTestSource: XRHitTestSource | null = null;
   private anchor: XRAnchor | null = null;
-  private lastState = -1;
+  /** the state the anchor logic last saw (null: none yet this session) */
+  private lastState: State | null = null;
   private savedBackground: Color | null = null;
   /** frames rendered in the current XR session (the XR test reads it) */
   xrFrames = 0;
@@ -61,13 +63,13 @@ export class XRManager {
     this.panels = [this.menu, this.control];
     for (const p of this.panels) {
       p.mesh.visible = false;
-      app.scene.add(p.mesh);
+      app.stage.scene.add(p.mesh);
     }
     this.reticle = new Mesh(new RingGeometry(0.04, 0.05, 32).rotateX(-Math.PI / 2), new MeshBasicMaterial({ color: 0x7dd3fc }));
     this.reticle.matrixAutoUpdate = false;
     this.reticle.visible = false;
-    app.scene.add(this.reticle);
-    const r = app.renderer;
+    app.stage.scene.add(this.reticle);
+    const r = app.stage.renderer;
     const handFactory = new XRHandModelFactory();
     for (let i = 0; i < 2; i++) {
       const ray = r.xr.getController(i);
@@ -87,7 +89,7 @@ export class XRManager {
       ray.addEventListener('squeezeend', () => this.release(h));
       const hand = r.xr.getHand(i);
       hand.add(handFactory.createHandModel(hand, 'spheres'));
-      app.scene.add(ray, grip, hand);
+      app.stage.scene.add(ray, grip, hand);
       this.hands.push(h);
     }
     app.frameHooks.push((t, f) => this.update(t, f));
@@ -137,22 +139,22 @@ export class XRManager {
     } catch {
       /* local */
     }
-    const r = this.app.renderer;
+    const r = this.app.stage.renderer;
     r.xr.setReferenceSpaceType(refType);
     this.session = session;
     this.mode = sup.mode;
     this.placed = false;
-    this.lastState = -1;
+    this.lastState = null;
     this.xrFrames = 0;
     session.addEventListener('end', () => this.onEnd());
     // background: passthrough (alpha-blend) and additive displays need a transparent / black clear
-    this.savedBackground = this.app.scene.background as Color | null;
-    this.app.scene.background = null;
+    this.savedBackground = this.app.stage.scene.background as Color | null;
+    this.app.stage.scene.background = null;
     r.setClearColor(0x000000, 0);
     await r.xr.setSession(session);
     this.blendMode = (session as XRSession & { environmentBlendMode?: string }).environmentBlendMode ?? 'opaque';
-    this.app.grid.visible = this.blendMode === 'opaque';
-    this.app.transform.detach();
+    this.app.stage.grid.visible = this.blendMode === 'opaque';
+    this.app.stage.transform.detach();
     for (const p of this.panels) p.mesh.visible = true;
     document.body.classList.add('xr-presenting');
     if (sup.mode === 'immersive-ar') this.setupHitTest(session);
@@ -174,14 +176,14 @@ export class XRManager {
     document.body.classList.remove('xr-presenting');
     for (const h of this.hands) this.release(h);
     const a = this.app;
-    a.scene.background = this.savedBackground;
-    a.renderer.setClearColor(0x0b1020, 1);
-    a.grid.visible = true;
-    a.placement.position.set(0, 0, 0);
-    a.placement.quaternion.identity();
-    a.resize();
-    a.frameCamera();
-    if (a.sm.state === 1) a.transform.attach(a.placement);
+    a.stage.scene.background = this.savedBackground;
+    a.stage.renderer.setClearColor(0x0b1020, 1);
+    a.stage.grid.visible = true;
+    a.stage.placement.position.set(0, 0, 0);
+    a.stage.placement.quaternion.identity();
+    a.stage.resize();
+    a.stage.frameCamera(a.session.robot);
+    if (a.sm.state === State.Place) a.stage.transform.attach(a.stage.placement);
     a.note('XR session ended', 'info');
   }
 
@@ -196,7 +198,7 @@ export class XRManager {
 
   /** Place the panels and the hologram in front of the user on the first XR frame. */
   private placeInFront(frame: XRFrame): boolean {
-    const ref = this.app.renderer.xr.getReferenceSpace();
+    const ref = this.app.stage.renderer.xr.getReferenceSpace();
     const pose = ref ? frame.getViewerPose(ref) : null;
     if (!pose) return false;
     const p = pose.transform.position, o = pose.transform.orientation;
@@ -210,7 +212,7 @@ export class XRManager {
       obj.quaternion.copy(yaw).multiply(new Quaternion().setFromAxisAngle(new Vector3(0, 1, 0), turn));
     };
     // hologram 0.75 m ahead, 0.45 m below the eyes; menu to the left, sliders to the right, both angled towards the user
-    const pl = this.app.placement;
+    const pl = this.app.stage.placement;
     place(pl, at(0, -0.32, -0.6));
     place(this.menu.mesh, at(-0.45, -0.1, -0.62), 0.6);
     place(this.control.mesh, at(0.45, -0.1, -0.62), -0.6);
@@ -228,24 +230,24 @@ export class XRManager {
     const s = app.sm.state;
     if (s !== this.lastState && this.placed) {
       // locked (or entering XR already locked): anchor it where it now is
-      if (s >= 2 && this.lastState < 2 && !this.anchor && this.placed) this.createAnchor(frame);
-      if (s === 1 && this.anchor) {
+      if (locked(s) && (this.lastState === null || !locked(this.lastState)) && !this.anchor && this.placed) this.createAnchor(frame);
+      if (s === State.Place && this.anchor) {
         this.anchor.delete();
         this.anchor = null;
       }
       this.lastState = s;
     }
-    const ref = app.renderer.xr.getReferenceSpace();
-    if (this.anchor && ref && s >= 2) {
+    const ref = app.stage.renderer.xr.getReferenceSpace();
+    if (this.anchor && ref && locked(s)) {
       const ap = frame.trackedAnchors?.has(this.anchor) !== false ? frame.getPose(this.anchor.anchorSpace, ref) : null;
       if (ap) {
         _m.fromArray(ap.transform.matrix);
-        _m.decompose(app.placement.position, app.placement.quaternion, _v);
+        _m.decompose(app.stage.placement.position, app.stage.placement.quaternion, _v);
       }
     }
     // hit test reticle (State 1 only, AR only)
     this.reticle.visible = false;
-    if (this.hitTestSource && s === 1 && ref) {
+    if (this.hitTestSource && s === State.Place && ref) {
       const hit = frame.getHitTestResults(this.hitTestSource)[0];
       const hp = hit?.getPose(ref);
       if (hp) {
@@ -279,11 +281,11 @@ export class XRManager {
   }
 
   private intersectHologram(): Intersection | null {
-    return this.raycaster.intersectObjects(this.app.hologram.pickables, false)[0] ?? null;
+    return this.raycaster.intersectObjects(this.app.stage.hologram.pickables, false)[0] ?? null;
   }
 
   private rayNearHologram(h: Hand): boolean {
-    const box = new Box3().setFromObject(this.app.hologram.group).expandByScalar(0.05);
+    const box = new Box3().setFromObject(this.app.stage.hologram.group).expandByScalar(0.05);
     if (box.isEmpty()) return false;
     this.setRay(h);
     return box.containsPoint(this.raycaster.ray.origin) || this.raycaster.ray.intersectsBox(box);
@@ -312,7 +314,7 @@ export class XRManager {
     }
     if (h.hoverPanel) return; // the panel's background
     const s = app.sm.state;
-    if (s === 2) {
+    if (s === State.Locked) {
       const hit = this.intersectHologram();
       if (hit) {
         const k = hit.object.userData.platform as number;
@@ -321,14 +323,14 @@ export class XRManager {
       }
       return;
     }
-    if (s === 1) {
+    if (s === State.Place) {
       if (this.rayNearHologram(h)) {
-        this.grab(h, app.placement, true); // a pinch on the hologram grabs it (hands have no squeeze)
+        this.grab(h, app.stage.placement, true); // a pinch on the hologram grabs it (hands have no squeeze)
       } else if (this.reticle.visible) {
         // place the hologram on the real surface the reticle shows
-        this.reticle.matrix.decompose(app.placement.position, _q, _v);
-        _e.setFromQuaternion(app.placement.quaternion, 'YXZ');
-        app.placement.quaternion.setFromEuler(_e.set(0, _e.y, 0));
+        this.reticle.matrix.decompose(app.stage.placement.position, _q, _v);
+        _e.setFromQuaternion(app.stage.placement.quaternion, 'YXZ');
+        app.stage.placement.quaternion.setFromEuler(_e.set(0, _e.y, 0));
       }
     }
   }
@@ -352,8 +354,8 @@ export class XRManager {
       this.grab(h, h.hoverPanel.mesh, false);
       return;
     }
-    if (this.app.sm.state === 1 && this.rayNearHologram(h)) this.grab(h, this.app.placement, false);
-    else if (this.app.sm.state >= 2 && this.rayNearHologram(h)) this.app.note('the hologram is locked: press Drag in the menu to move it', 'info');
+    if (this.app.sm.state === State.Place && this.rayNearHologram(h)) this.grab(h, this.app.stage.placement, false);
+    else if (locked(this.app.sm.state) && this.rayNearHologram(h)) this.app.note('the hologram is locked: press Drag in the menu to move it', 'info');
   }
 
   private grab(h: Hand, obj: Object3D, bySelect: boolean): void {
@@ -367,8 +369,8 @@ export class XRManager {
     const obj = h.grabbing;
     if (!obj) return;
     h.grabbing = null;
-    this.app.scene.attach(obj);
-    if (obj === this.app.placement) {
+    this.app.stage.scene.attach(obj);
+    if (obj === this.app.stage.placement) {
       // the robot stands upright: keep only the rotation about the vertical
       _e.setFromQuaternion(obj.quaternion, 'YXZ');
       obj.quaternion.setFromEuler(_e.set(0, _e.y, 0));
@@ -376,9 +378,9 @@ export class XRManager {
   }
 
   private createAnchor(frame: XRFrame): void {
-    const ref = this.app.renderer.xr.getReferenceSpace();
+    const ref = this.app.stage.renderer.xr.getReferenceSpace();
     if (!ref || typeof frame.createAnchor !== 'function') return;
-    const p = this.app.placement;
+    const p = this.app.stage.placement;
     try {
       const t = new XRRigidTransform(
         { x: p.position.x, y: p.position.y, z: p.position.z },
@@ -386,7 +388,7 @@ export class XRManager {
       );
       frame.createAnchor(t, ref)?.then(
         (a) => {
-          if (this.app.sm.state >= 2 && this.session) this.anchor = a;
+          if (locked(this.app.sm.state) && this.session) this.anchor = a;
           else a.delete();
         },
         () => undefined, // no anchors here: the placed pose is kept
