@@ -8,7 +8,7 @@ one cycle), the server in this process on that
 port (``softtwin serve --serial PTY``: SerialLink, the full serial path), 10 viewers in a third
 process (they read and discard everything), and lets it run.
 
-Measured inside the server (:class:`softtwin.server.core.LatencyLog`), on ``time.monotonic``:
+Measured inside the server (:class:`softtwin.server.latency.LatencyLog`), on ``time.monotonic``:
 
 - **latency**: from the moment the link's reader thread got the bytes of the frame that
   completed a telemetry cycle (``host_t_s`` of the last IMU frame; the firmware sends STA, then

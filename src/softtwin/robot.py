@@ -299,6 +299,23 @@ def firmware_mismatch(robot: Robot, info: Any) -> str | None:
             f"the firmware reports {info.modules} with {','.join(map(str, have))}")
 
 
+def check_within_envelope(robot: Robot, envelope: Robot, source: str) -> None:
+    """RobotError unless every module of ``robot`` keeps within ``envelope``'s length limits
+    (same modules and actuator counts; ``length_min_mm`` not below, ``length_max_mm`` not above)."""
+    if robot.actuator_counts != envelope.actuator_counts:
+        raise RobotError(f"{source}: modules: the robot's hard limits (from {envelope.source}) are for "
+                         f"{envelope.n_modules} modules with {','.join(map(str, envelope.actuator_counts))} "
+                         f"actuators; the description has {robot.n_modules} with "
+                         f"{','.join(map(str, robot.actuator_counts))}")
+    for i, (m, e) in enumerate(zip(robot.modules, envelope.modules)):
+        for key, v, lim, past in (("length_max_mm", m.length_max, e.length_max, m.length_max > e.length_max + 1e-9),
+                                  ("length_min_mm", m.length_min, e.length_min, m.length_min < e.length_min - 1e-9)):
+            if past:
+                raise RobotError(f"{source}: modules[{i}].{key}: {v / MM:g} mm is past this robot's hard "
+                                 f"limit of {lim / MM:g} mm (from {envelope.source}; change it there and "
+                                 "restart the server)")
+
+
 def load_robot(path: str | Path) -> Robot:
     """Load and validate a robot description from a TOML file.
 

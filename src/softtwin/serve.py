@@ -172,12 +172,13 @@ async def serve_async(args, ready=None, config_overrides: dict | None = None) ->
     ready : callable (ServerHandle) -> None, optional
         Called once listening (in-process use: tests, benchmarks).
     config_overrides : dict, optional
-        Further :class:`softtwin.server.core.ServerConfig` fields (time-outs, limits).
+        Further :class:`softtwin.server.config.ServerConfig` fields (time-outs, limits).
     """
     from .link import SerialLink
     from .robot import default_robot_path, load_robot
     from .server.app import WebApp
-    from .server.core import RobotService, ServerConfig
+    from .server.config import ServerConfig
+    from .server.core import RobotService
 
     # hand the GIL over more often than every 5 ms: the serial reader, the safety thread and
     # the event loop wait less behind the control thread's numerics

@@ -119,7 +119,7 @@ def test_a02_a_limits_file_narrows_what_a_client_may_set(tmp_path):
 
 # ------------------------------------------------------------------ A3. never a NaN on the wire
 def test_a03_no_message_carries_a_non_finite_number(fault_server, fault_clients):
-    from softtwin.server.core import _dumps
+    from softtwin.server.api import dumps as _dumps
 
     assert _dumps({"a": float("nan"), "b": [float("inf")]}) == '{"a":null,"b":[null]}'
     op = fault_clients("operator")

@@ -31,7 +31,7 @@ import hmac
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
@@ -41,9 +41,13 @@ from .. import __version__
 from .. import kinematics as kin
 from ..estimation.health import SETTLE_AFTER_VENT_S, SensorHealth
 from ..link import CLOSED, CONNECTING, READY, ImuSample, StatusSample, TofSample
-from ..observers import DEFAULT_OBSERVER, OBSERVERS, make_observer
+from ..observers import OBSERVERS, make_observer
 from ..protocol import Fault
-from ..robot import Robot, RobotError, firmware_mismatch, robot_from_dict
+from ..robot import Robot, RobotError, check_within_envelope, firmware_mismatch, robot_from_dict
+from .api import EventKind, LinkApi, Mode, dumps, fault_names, printable, rounded
+from .config import ServerConfig
+from .latency import LatencyLog
+from .record import SessionRecord
 from .safety import GuardedDevice, LoopWatchdog
 from .session import Client, Lease, TokenBucket, new_session_id, text_frame
 from .validate import OPERATOR_TYPES, MessageError, parse_json, validate_client_message
@@ -54,195 +58,10 @@ log = logging.getLogger("softtwin.server")
 
 PROTOCOL = 1
 MM = 1e-3
-_FAULT_NAMES = [(f, f.name) for f in Fault]
-
-
-@dataclass
-class ServerConfig:
-    """Settings of a :class:`RobotService` (times in s, rates in Hz, sizes in bytes).
-
-    Attributes
-    ----------
-    token : str
-        Clients must send it in ``hello`` (compared in constant time).
-    state_rate_hz : float
-        State messages per second (20..100, default 30).
-    heartbeat_timeout_s : float
-        Operator silence that stops a move (0.5).
-    lease_timeout_s : float
-        Holder silence after which another client may take the lease (5).
-    max_message_bytes : int
-        Larger client messages close the connection (1009).
-    max_messages_per_s : float
-        Per client; beyond it ``rate_limited``; a flood closes the connection (1008).
-    send_queue_max : int
-        Non-state messages waiting for one client; beyond it the client is dropped.
-    send_timeout_s : float
-        A client whose socket takes nothing for this long is dropped.
-    socket_sndbuf_bytes : int
-        Kernel send buffer of each client socket (bounded, so that a client that stops reading
-        is noticed within seconds rather than after megabytes; 0: the system's autotuning).
-    hello_timeout_s : float
-        Time to send ``hello`` after connecting.
-    tolerance_mm : float
-        Default move tolerance [mm].
-    move_timeout_s : float
-    stall_s : float
-        Event-loop stall that closes the valves (0.3).
-    observer : str
-    tare_s : float
-        IMU calibration pose [s]: the robot rests vented and straight for the first ``tare_s``
-        of telemetry, whose mean IMU reading is taken as straight (the IMUs' mounting offsets
-        removed); the state is not valid, and moves are refused, until then. 0: no tare.
-    workspace_samples : int
-        Reachable positions per platform in the ``robot`` message (0: none).
-    allowed_origins : tuple of str
-        Extra browser origins allowed besides the server's own (development servers).
-    allowed_hosts : tuple of str
-        Extra names a request's ``Host`` header may give (besides the address connected to,
-        ``localhost`` on loopback and this machine's host names).
-    """
-
-    token: str
-    state_rate_hz: float = 30.0
-    heartbeat_timeout_s: float = 0.5
-    lease_timeout_s: float = 5.0
-    max_message_bytes: int = 65536
-    max_messages_per_s: float = 100.0
-    send_queue_max: int = 256
-    send_timeout_s: float = 2.0
-    socket_sndbuf_bytes: int = 256 * 1024
-    hello_timeout_s: float = 10.0
-    tolerance_mm: float = 3.0
-    move_timeout_s: float = 60.0
-    stall_s: float = 0.3
-    observer: str = DEFAULT_OBSERVER
-    tare_s: float = 0.0
-    workspace_samples: int = 64
-    allowed_origins: tuple = ()
-    allowed_hosts: tuple = ()
-
-    def __post_init__(self) -> None:
-        if not 20.0 <= self.state_rate_hz <= 100.0:
-            raise ValueError(f"state_rate_hz {self.state_rate_hz} must be within 20..100 Hz")
-        if self.observer not in OBSERVERS:
-            raise ValueError(f"observer {self.observer!r} is not one of {', '.join(OBSERVERS)}")
-        if not self.token:
-            raise ValueError("token must not be empty")
-        if not 0.0 <= self.tare_s <= 60.0:
-            raise ValueError(f"tare_s {self.tare_s} must be within 0..60 s")
-
-
-class LatencyLog:
-    """Latency samples of the state path, on ``time.monotonic``.
-
-    For every state pushed by telemetry, ``add_probe`` opens a sample with two times: the
-    arrival of the frame that completed it (the link's reader thread got its bytes:
-    ``host_t_s``) and of the oldest frame it carries that no earlier state carried. Each
-    client's sender reports when its copy has been written to the socket; the sample is closed
-    when the last client's copy is out. So ``latency`` = newest frame read -> state sent to
-    every client, ``age`` = oldest new frame read -> the same instant (it includes the time the
-    rest of the telemetry cycle took on the wire). Bounded: the newest ``maxlen`` samples.
-    """
-
-    def __init__(self, maxlen: int = 100000) -> None:
-        import collections
-
-        self.latency: collections.deque = collections.deque(maxlen=maxlen)
-        self.age: collections.deque = collections.deque(maxlen=maxlen)
-        self.cpu: collections.deque = collections.deque(maxlen=maxlen)
-        self.wake: collections.deque = collections.deque(maxlen=maxlen)
-        self._open: dict[float, list] = {}
-        self.cpu0 = 0.0  # event-loop thread CPU time when the current telemetry burst came in
-        self.t_drain = 0.0  # monotonic time the loop started on the current burst
-
-    def clear(self) -> None:
-        self.latency.clear()
-        self.age.clear()
-        self.cpu.clear()
-        self.wake.clear()
-
-    def add_probe(self, probe_t: float, oldest_t: float, n_clients: int) -> None:
-        if n_clients > 0:
-            self.wake.append(max(0.0, self.t_drain - probe_t))
-            self._open[probe_t] = [n_clients, 0.0, oldest_t, self.cpu0]
-            if len(self._open) > 1000:  # clients that never send: forget the oldest
-                for k in list(self._open)[:500]:
-                    del self._open[k]
-
-    def sent(self, probe_t: float, sent_t: float) -> None:
-        entry = self._open.get(probe_t)
-        if entry is None:
-            return
-        entry[0] -= 1
-        entry[1] = max(entry[1], sent_t)
-        if entry[0] <= 0:
-            del self._open[probe_t]
-            self.latency.append(entry[1] - probe_t)
-            self.age.append(entry[1] - entry[2])
-            self.cpu.append(time.thread_time() - entry[3])
-
-    @staticmethod
-    def _pct(values, qs) -> dict:
-        a = np.asarray(values, float) * 1e3
-        if a.size == 0:
-            return {f"p{q}": math.nan for q in qs} | {"n": 0, "max": math.nan}
-        return {f"p{q}": float(np.percentile(a, q)) for q in qs} | {"n": int(a.size), "max": float(a.max())}
-
-    def percentiles_ms(self, qs=(50, 99)) -> dict[str, dict]:
-        """``{"latency": {"p50", "p99", "max", "n"}, "age": {...}, "cpu": {...}, "wake": {...}}``
-        in ms.
-
-        ``cpu``: CPU time of the event-loop thread from the burst's arrival to the last send
-        (observer, state, JSON, every client's send): the part that does not depend on how
-        busy the machine is. ``wake``: from the frame's read to the loop starting on it (the
-        thread hand-over).
-        """
-        return {"latency": self._pct(self.latency, qs), "age": self._pct(self.age, qs),
-                "cpu": self._pct(self.cpu, qs), "wake": self._pct(self.wake, qs)}
 
 
 class _GcTrigger:
     """A tracked object whose allocation lets the collector run (:meth:`RobotService._cycle_done`)."""
-
-
-def _r(values, digits: int = 3) -> list:
-    """Rounded Python floats (None for NaN) of an array in mm (or any unit)."""
-    return [round(v, digits) if math.isfinite(v) else None for v in np.asarray(values, float).tolist()]
-
-
-def printable(text: str) -> str:
-    """``text`` with every non-printable character escaped (``\\n``, ``\\x1b``): a name a
-    client chose cannot forge a log line or a terminal escape."""
-    if text.isprintable():
-        return text
-    return "".join(ch if ch.isprintable() else ascii(ch)[1:-1] for ch in text)
-
-
-def _dumps(msg: dict) -> str:
-    """A message as compact JSON text; never a NaN or Infinity literal (non-finite -> null)."""
-    return orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY).decode()
-
-
-def check_within_envelope(robot: Robot, envelope: Robot, source: str) -> None:
-    """RobotError unless every module of ``robot`` keeps within ``envelope``'s length limits
-    (same modules and actuator counts; ``length_min_mm`` not below, ``length_max_mm`` not above)."""
-    if robot.actuator_counts != envelope.actuator_counts:
-        raise RobotError(f"{source}: modules: the robot's hard limits (from {envelope.source}) are for "
-                         f"{envelope.n_modules} modules with {','.join(map(str, envelope.actuator_counts))} "
-                         f"actuators; the description has {robot.n_modules} with "
-                         f"{','.join(map(str, robot.actuator_counts))}")
-    for i, (m, e) in enumerate(zip(robot.modules, envelope.modules)):
-        for key, v, lim, past in (("length_max_mm", m.length_max, e.length_max, m.length_max > e.length_max + 1e-9),
-                                  ("length_min_mm", m.length_min, e.length_min, m.length_min < e.length_min - 1e-9)):
-            if past:
-                raise RobotError(f"{source}: modules[{i}].{key}: {v / MM:g} mm is past this robot's hard "
-                                 f"limit of {lim / MM:g} mm (from {envelope.source}; change it there and "
-                                 "restart the server)")
-
-
-def _fault_names(flags: int) -> list[str]:
-    return [name for f, name in _FAULT_NAMES if flags & f]
 
 
 @dataclass
@@ -297,6 +116,7 @@ class RobotService:
         self.truth = truth
         self.controller_factory = controller_factory or _default_controller
         self.t0 = time.monotonic()
+        self.rec = SessionRecord(recorder, self.t0, truth)
         self.loop: asyncio.AbstractEventLoop | None = None
         self.latency = LatencyLog()
         # robot & models
@@ -340,7 +160,7 @@ class RobotService:
         self._last_telemetry_t = -math.inf
         self._reset_ack_t = -math.inf
         # modes
-        self.mode = "idle"
+        self.mode = Mode.IDLE
         self.estop_latched = False
         self._estop_busy = False  # an ESTOP is on its way to the firmware
         self._estop_sent_t = -math.inf
@@ -430,7 +250,7 @@ class RobotService:
         self._closing = True
         log.info("shutting down: closing the valves")
         if self.move is not None:
-            self._end_move("stopped", "stopped", "the server is shutting down", close=False)
+            self._end_move(Mode.STOPPED, EventKind.STOPPED, "the server is shutting down", close=False)
         loop = asyncio.get_running_loop()
         if self.guard is not None and self.guard.estopped:
             # the link's close sends CLOSE: let the e-stop's venting (pulse_max) finish first
@@ -485,11 +305,11 @@ class RobotService:
 
     # ================================================================== link state (loop)
     @property
-    def link_api_state(self) -> str:
+    def link_api_state(self) -> LinkApi:
         """``connecting`` (never ready yet), ``ready``, or ``unknown`` (lost)."""
         if self.link_state == READY:
-            return "ready"
-        return "unknown" if self._ever_ready else "connecting"
+            return LinkApi.READY
+        return LinkApi.UNKNOWN if self._ever_ready else LinkApi.CONNECTING
 
     def _on_link_state(self, state: str) -> None:
         prev = self.link_state
@@ -513,11 +333,11 @@ class RobotService:
             self.controller = self.controller_factory(self.robot, self.guard, self.link.info)
             if not first:
                 if self.estop_latched:
-                    self.mode = "estop"
-                elif self._aborted_by_link or self.mode == "unknown":
-                    self.mode = "stopped" if self._aborted_by_link else "idle"
+                    self.mode = Mode.ESTOP
+                elif self._aborted_by_link or self.mode == Mode.UNKNOWN:
+                    self.mode = Mode.STOPPED if self._aborted_by_link else Mode.IDLE
                 self._aborted_by_link = False
-                self._event("link_ready", "serial link ready again; nothing was replayed")
+                self._event(EventKind.LINK_READY, "serial link ready again; nothing was replayed")
             else:
                 info = self.link.info
                 self._record_event("link_ready", f"serial link ready: firmware {getattr(info, 'fw_version', '?')}")
@@ -526,11 +346,11 @@ class RobotService:
             self.valid = self._was_valid = False
             if self.move is not None:
                 self._aborted_by_link = True
-                self._end_move("stopped", "link_lost", "serial link lost: move aborted", close=False,
+                self._end_move(Mode.STOPPED, EventKind.LINK_LOST, "serial link lost: move aborted", close=False,
                                event=False, halt=False)
-            self.mode = "unknown"
+            self.mode = Mode.UNKNOWN
             self.valid = self._was_valid = False
-            self._event("link_lost", f"serial link lost ({getattr(self.link, 'last_error', '') or state}); "
+            self._event(EventKind.LINK_LOST, f"serial link lost ({getattr(self.link, 'last_error', '') or state}); "
                         "the firmware watchdog closes the valves")
         self._push_state()
 
@@ -648,7 +468,7 @@ class RobotService:
             self._pend_roll = self._pend_pitch = None
             self._pend_t, self._pend_since = -math.inf, None
             self._observe(t, None, roll, pitch)
-            if self.move is not None and self.mode == "moving":
+            if self.move is not None and self.mode == Mode.MOVING:
                 self._control_step()
 
     def _observe(self, t: float, tof, roll, pitch, estimate: bool = True) -> None:
@@ -668,15 +488,6 @@ class RobotService:
         if self.recorder is not None:
             self._record_later(self._record_estimate, est)
         self._update_validity()
-
-    def _record_input(self, t, epoch, estimate, M, tof, roll, pitch, t_ns) -> None:
-        """Record one observer update's input row (``/observer/input``)."""
-        nan = [None] * M
-        row = {"t_s": t, "epoch": epoch, "estimate": estimate,
-               "tof_m": nan if tof is None else tof.tolist(),
-               "roll_rad": nan if roll is None else roll.tolist(),
-               "pitch_rad": nan if pitch is None else pitch.tolist()}
-        self._record("/observer/input", row, t_ns)
 
     def _record_later(self, fn, *args) -> None:
         """Record after the state went out (on the loop), or now without one."""
@@ -703,9 +514,9 @@ class RobotService:
                                                  round(now - s.imu_t[i], 3)) for i in range(self.robot.n_modules)])
             msg = s.describe(now) or "the estimate is not valid"
             if self.move is not None:
-                self._end_move("stopped", "sensor_invalid", msg + ": move stopped, valves closed")
+                self._end_move(Mode.STOPPED, EventKind.SENSOR_INVALID, msg + ": move stopped, valves closed")
             else:
-                self._event("sensor_invalid", msg, {"modules": bad})
+                self._event(EventKind.SENSOR_INVALID, msg, {"modules": bad})
         self._was_valid = ok
 
     def _on_status(self, s: StatusSample) -> None:
@@ -720,12 +531,12 @@ class RobotService:
         if flags & Fault.ESTOP and not self.estop_latched and s.host_t_s > self._reset_ack_t:
             self.estop_latched = True
             if self.move is not None:
-                self._end_move("estop", "estop", "emergency stop (robot): move aborted", close=False,
+                self._end_move(Mode.ESTOP, EventKind.ESTOP, "emergency stop (robot): move aborted", close=False,
                                event=False)
             self.guard.disarm()
             self.guard.mark_estopped()
-            self.mode = "estop"
-            self._event("estop", "emergency stop latched by the robot (e-stop input or firmware)",
+            self.mode = Mode.ESTOP
+            self._event(EventKind.ESTOP, "emergency stop latched by the robot (e-stop input or firmware)",
                         {"source": "firmware"})
 
     def _after_estimate(self, probe_t: float | None, cycle_end: bool) -> None:
@@ -737,7 +548,7 @@ class RobotService:
             self._force_push = False
             self._take_credit()
             self._push_state(probe_t)
-        if self.move is not None and self.mode == "moving":
+        if self.move is not None and self.mode == Mode.MOVING:
             self._control_step()  # after the state: the control thread then competes for the GIL
         if self.estimate_listeners and self.estimate is not None:
             for fn in list(self.estimate_listeners):
@@ -807,7 +618,7 @@ class RobotService:
             "pitch_deg": None if p is None else round(math.degrees(p), 2),
             "tof_ok": tok, "imu_ok": iok,
         } for tof, h, r, p, tok, iok in zip(s.tof_m, heights, s.roll, s.pitch, tof_ok, imu_ok)]
-        faults = _fault_names(self.fw_faults) if self.link_state == READY else []
+        faults = fault_names(self.fw_faults) if self.link_state == READY else []
         if self.estop_latched and "ESTOP" not in faults:
             faults.append("ESTOP")
         if self.robot_mismatch:
@@ -835,9 +646,10 @@ class RobotService:
         return "stopped" if getattr(self.recorder, "stopped", None) else "on"
 
     @property
-    def mode_api(self) -> str:
+    def mode_api(self) -> Mode:
+        """The mode the clients see: ``unknown`` while a link that was ready is lost."""
         if self.link_state != READY and self._ever_ready:
-            return "unknown"
+            return Mode.UNKNOWN
         return self.mode
 
     def _push_state(self, probe_t: float | None = None) -> None:
@@ -901,7 +713,7 @@ class RobotService:
             if self._stall_flag is not None:
                 gap, self._stall_flag = self._stall_flag, None
                 if self.move is not None:
-                    self._end_move("stopped", "stopped",
+                    self._end_move(Mode.STOPPED, EventKind.STOPPED,
                                    f"event loop stalled for {gap * 1e3:.0f} ms: valves closed", close=False)
             for c in list(self.clients.values()):
                 if not c.closed and c.stalled(now):
@@ -911,7 +723,7 @@ class RobotService:
             why = getattr(self.recorder, "stopped", None) if self.recorder is not None else None
             if why and not self._told_recording_stopped:
                 self._told_recording_stopped = True
-                self._event("recording_stopped", f"recording stopped: {why}; the session goes on unrecorded")
+                self._event(EventKind.RECORDING_STOPPED, f"recording stopped: {why}; the session goes on unrecorded")
                 self._push_state()
             self.watchdog.armed = self.move is not None
 
@@ -923,72 +735,24 @@ class RobotService:
 
     # ================================================================== recording
     def _record(self, topic: str, obj: dict, t_ns: int | None = None) -> None:
-        if self.recorder is not None:
-            self.recorder.write(topic, obj, t_ns)
+        self.rec.write(topic, obj, t_ns)
 
     def _record_event(self, kind: str, message: str, data: dict | None = None) -> None:
-        obj = {"kind": kind, "message": message, "t_s": self.now_s()}
-        if data:
-            obj["data"] = data
-        self._record("/events", obj)
+        self.rec.event(kind, message, self.now_s(), data)
+
+    def _record_input(self, t, epoch, estimate, M, tof, roll, pitch, t_ns) -> None:
+        self.rec.observer_input(t, epoch, estimate, M, tof, roll, pitch, t_ns)
 
     def _record_samples(self, samples: list, offset: float) -> None:
-        """Record raw telemetry samples (SI; ``t_s`` on the observer's time axis)."""
-        t0 = self.t0
-        for s in samples:
-            t_obs = s.t_s + offset
-            host = s.host_t_s - t0
-            if isinstance(s, ImuSample):
-                self._record("/sensors/imu", {"module": s.module, "roll_rad": s.roll_rad,
-                                              "pitch_rad": s.pitch_rad, "calib": s.calib,
-                                              "status": s.status, "fw_t_s": s.t_s, "t_s": t_obs,
-                                              "host_t_s": host, "seq": s.seq})
-            elif isinstance(s, TofSample):
-                self._record("/sensors/tof", {"module": s.module, "distance_m": s.distance_m,
-                                              "status": s.status, "fw_t_s": s.t_s, "t_s": t_obs,
-                                              "host_t_s": host, "seq": s.seq})
-            else:
-                self._record("/sensors/status", {
-                    "faults": int(s.faults), "fault_names": _fault_names(int(s.faults)),
-                    "valves": s.valves, "fills_s": list(s.fills_s), "rx_bad": s.rx_bad,
-                    "fw_t_s": s.t_s, "t_s": t_obs, "host_t_s": host, "seq": s.seq})
+        self.rec.samples(samples, offset)
 
     def _record_estimate(self, est) -> None:
-        from ..viz.foxglove import frame_transforms, scene_update, tip_pose
-
-        pose = est.pose
-        finite = bool(np.all(np.isfinite(pose.p_upper)))
-        t_ns = self.recorder.now_ns()
-        self._record("/estimate", {
-            "t_s": est.t, "observer": self.observer_name, "valid": bool(est.valid),
-            "tip_m": pose.p_tip.tolist() if finite else None,
-            "upper_m": pose.p_upper.tolist() if finite else [],
-            "normals": pose.normals.tolist() if finite else [],
-            "height_m": est.height.tolist(), "lengths_m": pose.lengths.tolist(),
-            "epoch": self._epoch}, t_ns)
-        if self.truth is not None:
-            try:
-                tp = self.truth()
-                self._record("/truth", {"t_s": est.t, "tip_m": tp.p_tip.tolist(),
-                                        "upper_m": tp.p_upper.tolist(),
-                                        "lengths_m": tp.lengths.tolist()}, t_ns)
-            except Exception:
-                log.debug("truth unavailable", exc_info=True)
-        if not finite:
-            return
-        for tf in frame_transforms(pose, t_ns):
-            self._record("/tf", tf, t_ns)
-        self._record("/tip_pose", tip_pose(pose, t_ns), t_ns)
-        self._scene_n = getattr(self, "_scene_n", 0) + 1
-        if self._scene_n % 5 == 1:  # the scene at about 10 Hz
-            target = self.target.position if self.target is not None else None
-            self._record("/scene", scene_update(self.geo, pose, t_ns, target, self.valves), t_ns)
+        target = self.target.position if self.target is not None else None
+        self.rec.estimate(est, self.observer_name, self._epoch, self.geo, target, self.valves)
 
     def _on_command(self, verb: str, args: tuple, result, t: float) -> None:
         """Any thread: a command went to the robot."""
-        self._record("/commands", {"source": "server", "session": None, "type": verb,
-                                   "message": {"args": list(args)}, "ok": bool(result.ok),
-                                   "reason": result.reason, "t_s": t - self.t0})
+        self.rec.command(verb, args, result, t)
         if not result.ok and result.reason in ("not ready", "link lost", "closed"):
             log.info("%s %s: %s %s", verb, args, result.reason, result.detail)
         elif not result.ok and result.reason not in ("disarmed",):
@@ -1021,7 +785,7 @@ class RobotService:
         self._record("/commands", {"source": "client", "session": session, "type": "hello",
                                    "message": {"role": hello["role"], "client": name}, "t_s": self.now_s()})
         cfg = self.config
-        c.enqueue(_dumps({
+        c.enqueue(dumps({
             "type": "welcome", "protocol": PROTOCOL, "server": f"softtwin {__version__}",
             "session": session, "role": role, "observers": list(OBSERVERS),
             "observer": self.observer_name, "heartbeat_timeout_ms": cfg.heartbeat_timeout_s * 1e3,
@@ -1050,7 +814,7 @@ class RobotService:
         msg = {"type": "robot", "robot": self.robot.to_dict(), "revision": self.revision}
         if self._workspace is not None:
             msg["workspace_mm"] = self._workspace
-        return _dumps(msg)
+        return dumps(msg)
 
     def _compute_workspace(self, geo: kin.Geometry | None = None):
         """Reachable upper-platform positions, (M, n, 3) [mm] rounded to 0.1 (None: none asked)."""
@@ -1065,7 +829,7 @@ class RobotService:
         return np.ascontiguousarray(np.round(pose.p_upper * 1e3, 1).transpose(1, 0, 2))  # (M, n, 3)
 
     def _lease_message(self, session: str) -> str:
-        return _dumps({"type": "lease_state", "holder": self.lease.holder,
+        return dumps({"type": "lease_state", "holder": self.lease.holder,
                            "you": self.lease.holder == session})
 
     def _broadcast_lease(self) -> None:
@@ -1081,11 +845,11 @@ class RobotService:
             self._broadcast_lease()
 
     def _broadcast(self, msg: dict) -> None:
-        text = _dumps(msg)
+        text = dumps(msg)
         for c in list(self.clients.values()):
             c.enqueue(text)
 
-    def _event(self, kind: str, message: str, data: dict | None = None) -> None:
+    def _event(self, kind: EventKind, message: str, data: dict | None = None) -> None:
         msg: dict = {"type": "event", "kind": kind, "message": message}
         if data:
             msg["data"] = data
@@ -1098,7 +862,7 @@ class RobotService:
         msg = {"type": "error", "code": code, "message": message}
         if ref:
             msg["ref"] = ref
-        c.enqueue(_dumps(msg))
+        c.enqueue(dumps(msg))
 
     # ================================================================== messages
     def handle_text(self, c: Client, text: str | bytes) -> str | None:
@@ -1179,7 +943,7 @@ class RobotService:
             if "move" in msg and mv is not None and c.session == mv.session and msg["move"] != mv.client_id:
                 # the operator's client says which move it believes runs: not this one (its
                 # stop, or the end of this move, was lost on the way): stop now
-                self._end_move("stopped", "stopped", "stopped: the operator's client is not running "
+                self._end_move(Mode.STOPPED, EventKind.STOPPED, "stopped: the operator's client is not running "
                                f"this move (its heartbeat names move {msg['move']!r}): valves closed",
                                data={"heartbeat_move": msg["move"]})
             return
@@ -1187,7 +951,7 @@ class RobotService:
             out = {"type": "pong", "t_s": round(self.now_s(), 4)}
             if "id" in msg:
                 out["id"] = msg["id"]
-            c.enqueue(_dumps(out))
+            c.enqueue(dumps(out))
             return
         if mtype == "hello":
             raise MessageError("bad_message", "hello: already authenticated", "hello")
@@ -1226,7 +990,7 @@ class RobotService:
         if action == "release":
             if holder != c.session:
                 raise MessageError("forbidden", "lease release: you do not hold the lease", "lease")
-            self._abandon_moves("the operator released the lease: move stopped, valves closed", "stopped")
+            self._abandon_moves("the operator released the lease: move stopped, valves closed", EventKind.STOPPED)
             self._set_holder(None)
             return
         if holder == c.session:
@@ -1323,7 +1087,7 @@ class RobotService:
         elif "platform" in msg and (self.target is None or msg["platform"] != self.target.platform):
             raise MessageError("invalid_target", "platform: not the platform of the current target; "
                                "give position_mm with it (or set the target with set_target)", "move")
-        if self.estop_latched or self.mode == "estop":
+        if self.estop_latched or self.mode == Mode.ESTOP:
             raise MessageError("fault", "move: the emergency stop is latched; send reset first", "move")
         if self.link_state != READY:
             raise MessageError("not_ready", f"move: the serial link is {self.link_api_state}", "move")
@@ -1336,7 +1100,7 @@ class RobotService:
         tol_m = float(msg.get("tolerance_mm", self.config.tolerance_mm)) * MM
         tgt = self.target
         if self.move is not None:  # a new target while moving: the old move ends here
-            self._end_move("stopped", None, "replaced by a new move", close=False, event=False, halt=False)
+            self._end_move(Mode.STOPPED, None, "replaced by a new move", close=False, event=False, halt=False)
         self._move_gen += 1
         gen = self._move_gen
         est = self._estimate_for_control()
@@ -1375,10 +1139,10 @@ class RobotService:
             raise MessageError("invalid_target", f"move: {reason}", "move")
         self.move = _Move(gen, tgt.position.copy(), tgt.platform, tol_m, time.monotonic(), c.session,
                           client_id=msg.get("id"))
-        self.mode = "moving"
+        self.mode = Mode.MOVING
         p = (tgt.position * 1e3).round(2).tolist()
         where = "the tip" if tgt.platform is None else f"platform {tgt.platform}"
-        self._event("move_started", f"moving {where} to ({p[0]:g}, {p[1]:g}, {p[2]:g}) mm "
+        self._event(EventKind.MOVE_STARTED, f"moving {where} to ({p[0]:g}, {p[1]:g}, {p[2]:g}) mm "
                     f"within {tol_m * 1e3:g} mm",
                     {"target_mm": p, "platform": tgt.platform, "tolerance_mm": tol_m * 1e3,
                      **({"move_id": msg["id"]} if "id" in msg else {})})
@@ -1438,11 +1202,11 @@ class RobotService:
             log.exception("closed loop failed")
             status = None
             if gen == self._move_gen and self.move is not None:
-                self._end_move("stopped", "stopped", f"closed loop error: {exc}: valves closed")
+                self._end_move(Mode.STOPPED, EventKind.STOPPED, f"closed loop error: {exc}: valves closed")
         if gen == self._move_gen and self.move is not None and status is not None:
             self.move.last_status = status
             self._handle_status(status)
-        if self._control_pending and self.move is not None and self.mode == "moving":
+        if self._control_pending and self.move is not None and self.mode == Mode.MOVING:
             self._control_step()
 
     def _handle_status(self, st) -> None:
@@ -1452,15 +1216,15 @@ class RobotService:
                 "time_s": round(st.elapsed_s, 2), "pulses": st.pulses}
         if st.mode == "reached":
             tol = self.move.tolerance_m * 1e3
-            self._end_move("idle", "reached", f"reached within {tol:g} mm in {st.elapsed_s:.1f} s",
+            self._end_move(Mode.IDLE, EventKind.REACHED, f"reached within {tol:g} mm in {st.elapsed_s:.1f} s",
                            close=False, data=data, halt=False)
         elif st.mode == "timeout":
-            self._end_move("stopped", "timeout", st.reason or "time-out", data=data)
+            self._end_move(Mode.STOPPED, EventKind.TIMEOUT, st.reason or "time-out", data=data)
         elif st.reason.startswith("sensor"):
-            self._end_move("stopped", "sensor_invalid", st.reason, data=data)
+            self._end_move(Mode.STOPPED, EventKind.SENSOR_INVALID, st.reason, data=data)
             self._mark_frozen(st.suspect)
         else:
-            self._end_move("stopped", "stopped", st.reason or st.mode, data=data)
+            self._end_move(Mode.STOPPED, EventKind.STOPPED, st.reason or st.mode, data=data)
 
     def _mark_frozen(self, suspect) -> None:
         """After the loop stopped a move for a sensor (``MoveStatus.suspect``): that sensor is
@@ -1470,7 +1234,7 @@ class RobotService:
             log.warning("sensors marked frozen: IMU %s, TOF %s", s.imu_frozen, s.tof_frozen)
             self._update_validity()
 
-    def _end_move(self, mode: str, kind: str | None, message: str, *, close: bool = True,
+    def _end_move(self, mode: Mode, kind: EventKind | None, message: str, *, close: bool = True,
                   event: bool = True, data: dict | None = None, halt: bool = True) -> None:
         """End the running move: disarm, close the valves (safety thread), set the mode."""
         if self.move is not None and self.move.client_id is not None:
@@ -1487,7 +1251,7 @@ class RobotService:
                 self._safety_pool.submit(self.guard.halt, kind or "stop")
             if self.controller is not None:
                 self._control_pool.submit(self._stop_job, message, self.controller)
-        self.mode = "estop" if self.estop_latched else mode
+        self.mode = Mode.ESTOP if self.estop_latched else mode
         if kind and event:
             self._event(kind, message, data)
         self._push_state()
@@ -1503,7 +1267,7 @@ class RobotService:
             return
         owner = self.clients.get(self.move.session)
         if owner is None or self.lease.holder != self.move.session:
-            self._end_move("stopped", "operator_lost", "the operator who started this move is gone: "
+            self._end_move(Mode.STOPPED, EventKind.OPERATOR_LOST, "the operator who started this move is gone: "
                            "move stopped, valves closed")
             return
         now = time.monotonic()
@@ -1513,7 +1277,7 @@ class RobotService:
             self._hb_timer = self.loop.call_later(left, self._heartbeat_check)
             return
         silent_ms = (now - last) * 1e3 if math.isfinite(last) else None
-        self._end_move("stopped", "operator_lost",
+        self._end_move(Mode.STOPPED, EventKind.OPERATOR_LOST,
                        f"no message from the operator for {self.config.heartbeat_timeout_s * 1e3:.0f} ms: "
                        "move stopped, valves closed",
                        data={"silent_ms": round(silent_ms, 1) if silent_ms else None})
@@ -1533,13 +1297,13 @@ class RobotService:
         """``c`` is still connected and holds the lease."""
         return self.clients.get(c.session) is c and self.lease.holder == c.session
 
-    def _abandon_moves(self, message: str, kind: str = "operator_lost") -> None:
+    def _abandon_moves(self, message: str, kind: EventKind = EventKind.OPERATOR_LOST) -> None:
         """The lease holder is gone (disconnected, released, taken over): every move it started
         or queued ends now, valves closed, and none of them starts afterwards."""
         starting = self._starting is not None and self.move is None
         self._cancel_pending_moves()
         if self.move is not None:
-            self._end_move("stopped", kind, message)
+            self._end_move(Mode.STOPPED, kind, message)
         elif starting and self.guard is not None and self.link_state == READY:
             self._safety_pool.submit(self.guard.halt, "its operator left while the move started")
 
@@ -1547,11 +1311,11 @@ class RobotService:
         """Stop the move (or just close every valve): mode stopped."""
         self._cancel_pending_moves()
         if self.move is not None:
-            self._end_move("stopped", "stopped", "stopped by the operator: valves closed")
+            self._end_move(Mode.STOPPED, EventKind.STOPPED, "stopped by the operator: valves closed")
         else:
             if self.guard is not None and self.link_state == READY:
                 self._safety_pool.submit(self.guard.halt, "stop")
-            self._event("stopped", "valves closed (no move was running)")
+            self._event(EventKind.STOPPED, "valves closed (no move was running)")
 
     #: While the e-stop is latched, a repeated e-stop sends ESTOP to the firmware again at most
     #: this often [s] (one at a time), and is echoed to the clients and the log at most once
@@ -1576,9 +1340,9 @@ class RobotService:
         self._cancel_pending_moves()
         self.estop_latched = True
         if was_moving:
-            self._end_move("estop", None, "emergency stop", close=False, event=False, halt=False)
-        self.mode = "estop"
-        self._event("estop", f"emergency stop by {who}: every actuator vents", {"source": who})
+            self._end_move(Mode.ESTOP, None, "emergency stop", close=False, event=False, halt=False)
+        self.mode = Mode.ESTOP
+        self._event(EventKind.ESTOP, f"emergency stop by {who}: every actuator vents", {"source": who})
 
     def _send_estop(self, t_rx: float, repeat: bool = False) -> None:
         """ESTOP to the firmware on the safety thread (never two queued)."""
@@ -1598,7 +1362,7 @@ class RobotService:
             self._estop_echo_t = t_rx
             self._record("/commands", {"source": "client", "session": None, "type": "estop",
                                        "message": {"repeated": n}, "t_s": self.now_s()})
-            self._event("estop", f"emergency stop still latched ({n} more e-stop(s), the latest by {who}); "
+            self._event(EventKind.ESTOP, f"emergency stop still latched ({n} more e-stop(s), the latest by {who}); "
                         "send reset to release it", {"source": who, "repeated": n})
 
     def _estop_sent(self, fut, t_rx: float, repeat: bool = False) -> None:
@@ -1638,15 +1402,15 @@ class RobotService:
                 await self.loop.run_in_executor(self._safety_pool, self.guard.halt, "reset after an e-stop")
                 self.controller = self.controller_factory(self.robot, self.guard, getattr(self.link, "info", None))
                 self._settle_until = time.monotonic() + SETTLE_AFTER_VENT_S
-            if self.mode in ("estop", "stopped"):
-                self.mode = "idle"
-            self._event("reset", "faults cleared" + (" (emergency stop released: valves closed, "
+            if self.mode in (Mode.ESTOP, Mode.STOPPED):
+                self.mode = Mode.IDLE
+            self._event(EventKind.RESET, "faults cleared" + (" (emergency stop released: valves closed, "
                                                      "the loop starts again from the sensors)" if was else ""))
             self._push_state()
 
     # --- geometry / observer ------------------------------------------------------------
     def _set_geometry(self, data: dict) -> None:
-        if self.move is not None or self.mode == "moving":
+        if self.move is not None or self.mode == Mode.MOVING:
             raise MessageError("busy", "set_geometry: refused while moving (stop first)", "set_geometry")
         try:
             robot = robot_from_dict(data, "set_geometry")
@@ -1669,7 +1433,7 @@ class RobotService:
                 f"{','.join(map(str, info.actuators))} actuators; the description has "
                 f"{robot.n_modules} with {','.join(map(str, robot.actuator_counts))}"), "set_geometry")
         self._apply_robot(robot, workspace)
-        self._event("geometry", f"robot description replaced (revision {self.revision})",
+        self._event(EventKind.GEOMETRY, f"robot description replaced (revision {self.revision})",
                     {"revision": self.revision})
 
     def _apply_robot(self, robot: Robot, workspace: Any = None) -> None:
@@ -1724,7 +1488,7 @@ class RobotService:
             return
         self.observer_name = name
         self._rebuild_observer()
-        self._event("observer", f"observer {name}", {"observer": name})
+        self._event(EventKind.OBSERVER, f"observer {name}", {"observer": name})
 
 
 def _ik_preview(geo, position_m, platform, initial) -> dict:
@@ -1733,11 +1497,11 @@ def _ik_preview(geo, position_m, platform, initial) -> dict:
 
     ik = solve_target(geo, position_m, platform, initial if initial is not None else
                       np.mean(geo.flat_limits(), axis=0))
-    out = {"platform": platform, "position_mm": _r(position_m * 1e3),
-           "reachable": bool(ik.success), "lengths_mm": _r(ik.lengths * 1e3),
+    out = {"platform": platform, "position_mm": rounded(position_m * 1e3),
+           "reachable": bool(ik.success), "lengths_mm": rounded(ik.lengths * 1e3),
            "residual_mm": round(float(ik.residual) * 1e3, 3)}
     if not ik.success:
-        out["closest_mm"] = _r(ik.position * 1e3)
+        out["closest_mm"] = rounded(ik.position * 1e3)
     return out
 
 
