@@ -8,7 +8,7 @@ import pytest
 
 from softtwin import kinematics as kin
 from softtwin import protocol as p
-from softtwin.link import ImuSample, StatusSample, TofSample
+from softtwin.link import ImuSample, LinkError, StatusSample, TofSample
 from softtwin.model.actuator import Valve
 from softtwin.robot import robot_from_dict
 from softtwin.twin.clock import Clock, RealClock, VirtualClock
@@ -253,7 +253,7 @@ def test_virtual_device_goes_silent_to_the_watchdog_only_when_heartbeats_stop(pe
     dev.inflate(1, 0, 2.0)
     dev.advance(1.0)
     assert not dev.last_status.faults & p.Fault.WATCHDOG
-    dev._next_hb = float("inf")  # the host hangs
+    dev.set_line_faults("tx", drop=1.0)  # no heartbeat reaches the board (a hung host, a cut wire)
     dev.advance(0.4)
     assert dev.last_status.faults & p.Fault.WATCHDOG and dev.last_status.valves == "------"
 
@@ -267,6 +267,25 @@ def test_virtual_device_recovers_from_a_board_reset(peter):
     assert states[-3:] == ["lost", "connecting", "ready"]
     assert dev.counters.reconnects == 1 and dev.info.reset_cause == "WDT"
     assert dev.inflate(2, 2, 0.1).ok
+
+
+def test_virtual_device_refuses_a_watchdog_shorter_than_two_heartbeats_as_the_link_does(peter):
+    dev = VirtualDevice(peter, seed=0, firmware_args={"watchdog_ms": 150})
+    with pytest.raises(LinkError, match="watchdog 150 ms is shorter than two heartbeat periods"):
+        dev.open()
+    assert dev.state == "lost" and dev.session.fatal and dev.info is None
+
+
+def test_virtual_device_is_lost_to_silence_and_connects_again(peter):
+    states = []
+    dev = VirtualDevice(peter, seed=0, on_state=states.append)
+    dev.open()
+    dev.set_line_faults("rx", drop=1.0)  # the firmware's frames stop arriving
+    dev.advance(1.2)
+    assert states[-2:] == ["lost", "connecting"] and "silence" in dev.last_error
+    dev.set_line_faults("rx", drop=0.0)
+    assert dev.wait_state("ready", 3.0) and dev.counters.reconnects == 1
+    assert dev.inflate(1, 0, 0.1).ok
 
 
 def test_virtual_device_line_faults_are_counted_and_survived(peter):

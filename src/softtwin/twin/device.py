@@ -2,12 +2,14 @@
 
 :class:`VirtualDevice` pairs a :class:`~softtwin.twin.robot.SimulatedRobot` with a
 :class:`~softtwin.twin.firmware.FirmwareEmulator` on a
-:class:`~softtwin.twin.clock.VirtualClock`, and talks to it the way ``SerialLink`` talks to a
-board: it sends real encoded protocol lines (``HELLO``, ``HB`` every heartbeat period,
-``INF``/``VNT``/...), so every firmware rule applies (sequence window, limits, watchdog,
-latched faults), and it parses what the firmware sends with :mod:`softtwin.protocol` into the
-same typed samples, in SI (:class:`softtwin.link.TofSample`, :class:`~softtwin.link.ImuSample`,
-:class:`~softtwin.link.StatusSample`), delivered to a callback and to a bounded queue.
+:class:`~softtwin.twin.clock.VirtualClock`, and drives the same host side as ``SerialLink``:
+a :class:`softtwin.serial.HostSession` (handshake and its checks, ``HB`` every heartbeat
+period, sequence numbers, answers, time-outs, losses), fed the firmware's bytes and the
+virtual time. Real encoded protocol lines go both ways, so every firmware rule applies
+(sequence window, limits, watchdog, latched faults) and every host rule too; telemetry comes
+as the same typed samples, in SI (:class:`softtwin.link.TofSample`,
+:class:`~softtwin.link.ImuSample`, :class:`~softtwin.link.StatusSample`), delivered to a
+callback and to a bounded queue.
 
 Time passes only when the device is driven: :meth:`VirtualDevice.advance` (or
 ``clock.sleep(dt)``: the device installs itself as the clock's driver), and while a command
@@ -15,13 +17,14 @@ waits for its answer (as ``SerialLink``'s commands take real time, these take vi
 the answer's transmission at 115200 baud, about a millisecond). A 60 s session runs in a few
 seconds and is exactly reproducible for a seed.
 
-Differences from ``SerialLink`` (duck typing, no common base class):
+Differences from ``SerialLink`` (the same session and command methods, no common driver):
 
 - single-threaded: callbacks run inside :meth:`~VirtualDevice.advance` and the command calls;
 - ``host_t_s`` of the samples and ``latency_s`` of the results are virtual time;
 - no unplugging (use the pseudo-terminal twin, :mod:`softtwin.twin.pty`, for that); a board
-  reset (:meth:`VirtualDevice.reset_board`) is recovered like ``SerialLink`` does: pending
-  commands fail with ``"link lost"``, then a fresh handshake;
+  reset (:meth:`VirtualDevice.reset_board`) is recovered by the session as on ``SerialLink``:
+  pending commands fail with ``"link lost"``, then a fresh handshake; after another loss
+  (silence, no handshake) the device connects again at once (no port to reopen);
 - extra: :meth:`~VirtualDevice.advance`, :attr:`~VirtualDevice.sim`,
   :attr:`~VirtualDevice.firmware`, :attr:`~VirtualDevice.faults` (frame drop, corruption,
   delay on either direction).
@@ -35,11 +38,10 @@ from typing import Callable
 
 import numpy as np
 
-from .. import protocol as p
-from ..link import (CLOSED, DeviceCommands, CONNECTING, LOST, READY, REASON_CLOSED, REASON_LINK_LOST,
-                    REASON_NOT_READY, REASON_TIMEOUT, CommandResult, ImuSample, LinkCounters,
-                    LinkError, LinkInfo, Sample, StatusSample, TelemetryQueue, TimeUnwrapper,
-                    TofSample)
+from ..serial import (READY, REASON_TIMEOUT, STATE_CHANGES, CommandResult, DeviceCommands,
+                      HostSession, ImuSample, LinkCounters, LinkError, Lost, Sample,
+                      StatusSample, TelemetryQueue, TofSample)
+from ..serial.driver import session_attribute
 from ..robot import Robot
 from .clock import VirtualClock
 from .firmware import FirmwareEmulator
@@ -110,13 +112,13 @@ class LineFaults:
         return now_s + self.delay_s, line
 
 
-class _Pending:
-    __slots__ = ("verb", "sent_t", "result")
-
-    def __init__(self, verb: str, sent_t: float) -> None:
-        self.verb = verb
-        self.sent_t = sent_t
-        self.result: CommandResult | None = None
+def _lines(data: bytes) -> list[bytes]:
+    """``data`` cut after each LF (a last piece without LF kept as it is)."""
+    parts = data.split(b"\n")
+    out = [part + b"\n" for part in parts[:-1]]
+    if parts[-1]:
+        out.append(parts[-1])
+    return out
 
 
 class VirtualDevice(DeviceCommands):
@@ -136,6 +138,9 @@ class VirtualDevice(DeviceCommands):
         (``baud``, ``pulse_max_ms``, ...).
     command_timeout_s, heartbeat_period_s, handshake_timeout_s, boot_timeout_s : float [s]
         As for ``SerialLink`` (virtual seconds).
+    silence_timeout_s : float [s]
+        As for ``SerialLink``: no valid frame for this long while ready -> lost (then the
+        device connects again).
     queue_size : int
     on_telemetry : callable (Sample) -> None, optional
     on_state : callable (str) -> None, optional
@@ -143,6 +148,8 @@ class VirtualDevice(DeviceCommands):
     Attributes
     ----------
     clock, sim, firmware
+    session : softtwin.serial.HostSession
+        The host side (the same class under ``SerialLink``).
     telemetry : softtwin.link.TelemetryQueue
     faults : dict {"tx": LineFaults, "rx": LineFaults}
         ``tx`` = host -> firmware, ``rx`` = firmware -> host.
@@ -162,72 +169,47 @@ class VirtualDevice(DeviceCommands):
                  sim: SimulatedRobot | None = None, firmware_args: dict | None = None,
                  command_timeout_s: float = 0.5, heartbeat_period_s: float = 0.1,
                  handshake_timeout_s: float = 0.5, boot_timeout_s: float = 2.0,
-                 queue_size: int = 1024, on_telemetry: Callable[[Sample], None] | None = None,
+                 silence_timeout_s: float = 1.0, queue_size: int = 1024,
+                 on_telemetry: Callable[[Sample], None] | None = None,
                  on_state: Callable[[str], None] | None = None) -> None:
         self.clock = clock if clock is not None else VirtualClock()
         if not getattr(self.clock, "virtual", False):
             raise ValueError("VirtualDevice needs a VirtualClock (use SerialLink in real time)")
+        self.session = HostSession(
+            self.port_url, boot_timeout_s=boot_timeout_s, handshake_timeout_s=handshake_timeout_s,
+            command_timeout_s=command_timeout_s, heartbeat_period_s=heartbeat_period_s,
+            silence_timeout_s=silence_timeout_s)
         self.robot = robot
         self.seed = int(seed)
         self.sim = sim if sim is not None else SimulatedRobot(robot, seed, t0_s=self.clock.now())
         self.firmware = FirmwareEmulator(robot, self.sim, self.clock, **(firmware_args or {}))
-        self.command_timeout_s = command_timeout_s
-        self.heartbeat_period_s = heartbeat_period_s
-        self.handshake_timeout_s = handshake_timeout_s
-        self.boot_timeout_s = boot_timeout_s
         self.telemetry = TelemetryQueue(queue_size)
         self._on_telemetry = on_telemetry
         self._on_state = on_state
         self.faults = {"tx": LineFaults(seed * 2 + 1), "rx": LineFaults(seed * 2 + 2)}
-        self._counters = LinkCounters()
-        self._state = CONNECTING
+        self._callback_errors = 0
         self._closed = False
-        self._opened = False
-        self._info: LinkInfo | None = None
-        self._reset_cause: str | None = None
-        self._seq = 0
-        self._pending: dict[int, _Pending] = {}
-        self._asm = p.LineAssembler(max_line=4096)  # the host reads generously, then checks
-        self._gaps = p.SeqGapCounter()
-        self._unwrap = TimeUnwrapper()
-        self._hello_ref: int | None = None
-        self._deadline = math.inf  # of the current connection phase (BOOT wait, VER wait)
-        self._boot_seen = False  # a BOOT arrived since the last handshake
-        self._next_hb = math.inf
         self._tx_heap: list = []  # (arrival_s, n, bytes) of delayed host lines
         self._rx_heap: list = []  # (arrival_s, n, bytes) of delayed firmware lines
         self._n = 0
-        self.last_status: StatusSample | None = None
-        self.last_error = ""
         self.clock.driver = self.advance_to
 
-    # ------------------------------------------------------------------ state
-    @property
-    def state(self) -> str:
-        """``connecting``, ``ready``, ``lost`` or ``closed``."""
-        return self._state
-
-    @property
-    def info(self) -> LinkInfo | None:
-        """What the last handshake said (None before the first one)."""
-        return self._info
+    command_timeout_s = session_attribute("command_timeout_s")
+    heartbeat_period_s = session_attribute("heartbeat_period_s")
+    handshake_timeout_s = session_attribute("handshake_timeout_s")
+    boot_timeout_s = session_attribute("boot_timeout_s")
+    state = session_attribute("state", "``connecting``, ``ready``, ``lost`` or ``closed``.")
+    info = session_attribute("info", "What the last handshake said (None before the first one).")
+    last_status = session_attribute("last_status", "The last STA frame in SI, or None.")
+    last_error = session_attribute("last_error", "Why the device was last lost.")
 
     @property
     def counters(self) -> LinkCounters:
         """A snapshot of the counters."""
-        c = self._counters.copy()
+        c = self.session.counters.copy()
         c.telemetry_dropped = self.telemetry.dropped
+        c.callback_errors = self._callback_errors
         return c
-
-    def _set_state(self, state: str) -> None:
-        if self._state == state or (self._state == CLOSED and state != CLOSED):
-            return
-        self._state = state
-        if self._on_state is not None:
-            try:
-                self._on_state(state)
-            except Exception:
-                self._counters.callback_errors += 1
 
     # ------------------------------------------------------------------ life cycle
     def open(self, wait_s: float | None = None) -> bool:
@@ -240,44 +222,28 @@ class VirtualDevice(DeviceCommands):
         """
         if self._closed:
             raise LinkError("virtual: the device is closed")
-        self._opened = True
-        if self._state == READY:
-            return True
-        if wait_s is None:
-            wait_s = self.boot_timeout_s + self.handshake_timeout_s * 3 + 1
-        self._connect()
-        self.advance_to(self.clock.now() + wait_s, until=lambda: self._state == READY)
-        return self._state == READY
-
-    def _connect(self) -> None:
-        """Like SerialLink: listen for the board's BOOT (up to boot_timeout_s), then HELLO."""
-        self._set_state(CONNECTING)
-        if self._boot_seen:
-            self._send_hello()
-        else:
-            self._hello_ref = None
-            self._deadline = self.clock.now() + self.boot_timeout_s
-
-    def _send_hello(self) -> None:
-        self._boot_seen = False
-        self._hello_ref = self._alloc_seq()
-        self._deadline = self.clock.now() + self.handshake_timeout_s
-        self._send(p.HelloFrame(self._hello_ref).encode())
+        s = self.session
+        if s.state != READY:
+            if wait_s is None:
+                wait_s = s.boot_timeout_s + s.handshake_timeout_s * s.handshake_attempts + 1
+            self._handle(s.connect(self.clock.now(), fresh=False))
+            self.advance_to(self.clock.now() + wait_s, until=lambda: s.state == READY or s.fatal)
+        if s.fatal:
+            raise LinkError(s.last_error)
+        return s.state == READY
 
     def close(self, timeout_s: float = 1.0) -> None:
         """Send ``CLOSE`` (best effort), stop heartbeats. Idempotent."""
         if self._closed:
             return
-        if self._state == READY:
-            self._command(lambda s: p.CloseFrame(s).encode(), "CLOSE", 0.2)
+        if self.session.state == READY:
+            self._command("CLOSE", (), 0.2)
         self._closed = True
-        self._next_hb = math.inf
-        self._fail_pending(REASON_CLOSED, "the device was closed")
+        self._handle(self.session.close(self.clock.now()))
         if self.clock.driver == self.advance_to:
             self.clock.driver = None
-        self._set_state(CLOSED)
 
-    def __enter__(self) -> "VirtualDevice":
+    def __enter__(self) -> VirtualDevice:
         if not self.open():
             self.close()
             raise LinkError(self.last_error or "virtual: no handshake")
@@ -288,8 +254,8 @@ class VirtualDevice(DeviceCommands):
 
     def wait_state(self, state: str, timeout_s: float) -> bool:
         """Run until the device is in ``state`` (True) or ``timeout_s`` [s] passed (False)."""
-        self.advance_to(self.clock.now() + timeout_s, until=lambda: self._state == state)
-        return self._state == state
+        self.advance_to(self.clock.now() + timeout_s, until=lambda: self.session.state == state)
+        return self.session.state == state
 
     def get_telemetry(self, timeout_s: float | None = 0.0) -> Sample | None:
         """Oldest queued sample, running up to ``timeout_s`` [s] for one; None if none came."""
@@ -298,43 +264,53 @@ class VirtualDevice(DeviceCommands):
             self.advance_to(self.clock.now() + horizon, until=lambda: len(self.telemetry) > 0)
         return self.telemetry.get(0.0)
 
-    # ------------------------------------------------------------------ commands
-    def _command(self, build, verb: str, timeout_s: float | None) -> CommandResult:
-        timeout_s = self.command_timeout_s if timeout_s is None else timeout_s
-        if self._closed:
-            return CommandResult(False, REASON_CLOSED, detail="the device is closed")
-        if self._state != READY:
-            return CommandResult(False, REASON_NOT_READY, detail=f"device is {self._state}")
-        seq = self._alloc_seq()
-        pend = _Pending(verb, self.clock.now())
-        self._pending[seq] = pend
-        self._send(build(seq))
-        self.advance_to(self.clock.now() + timeout_s, until=lambda: pend.result is not None)
-        if pend.result is None:
-            self._pending.pop(seq, None)
-            self._counters.timeouts += 1
-            pend.result = CommandResult(False, REASON_TIMEOUT, self.clock.now() - pend.sent_t,
-                                        seq, f"no answer to {verb} {seq} in {timeout_s:g} s")
-        return pend.result
+    # ------------------------------------------------------------------ the session's I/O
+    def _command(self, verb: str, args: tuple, timeout_s: float | None) -> CommandResult:
+        data, cmd = self.session.command(verb, args, self.clock.now(), timeout_s)
+        self._send(data)
+        if cmd.result is None:  # the session times it out at its deadline, at the latest
+            self.advance_to(cmd.deadline_s + 1.0, until=lambda: cmd.result is not None)
+        return cmd.result or CommandResult(False, REASON_TIMEOUT, self.clock.now() - cmd.sent_s,
+                                           cmd.seq, "no result")
 
-    def _alloc_seq(self) -> int:
-        seq = self._seq
-        self._seq = p.seq_next(seq)
-        return seq
+    def _handle(self, events: list) -> None:
+        """Deliver the samples, report the state changes; connect again after a loss."""
+        for ev in events:
+            if isinstance(ev, (TofSample, ImuSample, StatusSample)):
+                self.telemetry.put(ev)
+                if self._on_telemetry is not None:
+                    try:
+                        self._on_telemetry(ev)
+                    except Exception:
+                        self._callback_errors += 1
+            elif isinstance(ev, STATE_CHANGES):
+                if self._on_state is not None:
+                    try:
+                        self._on_state(ev.state)
+                    except Exception:
+                        self._callback_errors += 1
+                if isinstance(ev, Lost) and not ev.fatal and not ev.board_reset \
+                        and not self._closed:  # no port to reopen: listen for the board again
+                    self._handle(self.session.connect(self.clock.now()))
 
-    def _send(self, line: bytes) -> None:
-        now = self.clock.now()
+    def _send(self, data: bytes) -> None:
+        if not data:
+            return
         f = self.faults["tx"]
-        if f.active:
+        if not f.active:
+            self.firmware.feed(data)
+            return
+        now = self.clock.now()
+        for line in _lines(data):
             out = f.apply(line, now)
             if out is None:
-                return
+                continue
             t, line = out
             if t > now:
                 self._n += 1
                 heapq.heappush(self._tx_heap, (t, self._n, line))
-                return
-        self.firmware.feed(line)
+            else:
+                self.firmware.feed(line)
 
     # ------------------------------------------------------------------ fault switches
     def reset_board(self, cause: str = "EXT") -> None:
@@ -359,18 +335,16 @@ class VirtualDevice(DeviceCommands):
 
     def advance_to(self, t_end_s: float, until: Callable[[], bool] | None = None) -> None:
         """Run up to clock time ``t_end_s`` [s] (or until ``until()`` is true), event by event."""
-        clock, fw = self.clock, self.firmware
+        clock, fw, s = self.clock, self.firmware, self.session
         end_ns = int(round(t_end_s * 1e9))
         same = 0
         while True:
             now_ns = clock.now_ns()
             t_ns = min(fw.next_event_ns(), end_ns)
-            for t in (self._next_hb, self._tx_heap[0][0] if self._tx_heap else math.inf,
+            for t in (s.next_deadline_s(), self._tx_heap[0][0] if self._tx_heap else math.inf,
                       self._rx_heap[0][0] if self._rx_heap else math.inf):
                 if t < math.inf:
                     t_ns = min(t_ns, int(math.ceil(t * 1e9)))
-            if self._state == CONNECTING and self._opened:
-                t_ns = min(t_ns, int(math.ceil(self._deadline * 1e9)))
             if t_ns > now_ns:
                 clock.advance_to_ns(t_ns)
                 same = 0
@@ -388,129 +362,29 @@ class VirtualDevice(DeviceCommands):
                 return
 
     def _host_io(self) -> None:
-        """Heartbeat, handshake retries and delayed host lines due now."""
+        """Delayed host lines due now; the session's timers (heartbeat, handshake, time-outs)."""
         now = self.clock.now()
         while self._tx_heap and self._tx_heap[0][0] <= now:
             self.firmware.feed(heapq.heappop(self._tx_heap)[2])
-        if self._state == READY and now >= self._next_hb:
-            self._send(p.HbFrame(self._alloc_seq()).encode())
-            self._counters.heartbeats += 1
-            self._next_hb += self.heartbeat_period_s
-            if self._next_hb <= now:
-                self._next_hb = now + self.heartbeat_period_s
-        if self._state == CONNECTING and self._opened and now >= self._deadline:
-            self._send_hello()  # no BOOT, or no VER in time: (again) HELLO
+        events = self.session.tick(now)
+        self._send(self.session.data_to_send())
+        self._handle(events)
 
     def _pump(self) -> None:
-        """Read what the firmware sent, dispatch it."""
+        """Hand what the firmware sent (through the line's faults) to the session."""
         data = self.firmware.take_output()
         now = self.clock.now()
-        lines = self._asm.feed(data) if data else []
         f = self.faults["rx"]
-        ready_lines = []
-        if f.active:
-            for line in lines:
+        if data and f.active:
+            for line in _lines(data):
                 out = f.apply(line, now)
-                if out is None:
-                    continue
-                t, line = out
-                self._n += 1
-                heapq.heappush(self._rx_heap, (t, self._n, line))
-        else:
-            ready_lines = lines
+                if out is not None:
+                    self._n += 1
+                    heapq.heappush(self._rx_heap, (out[0], self._n, out[1]))
+            data = b""
         while self._rx_heap and self._rx_heap[0][0] <= now:
-            ready_lines.append(heapq.heappop(self._rx_heap)[2])
-        for line in ready_lines:
-            self._line(line, now)
-
-    def _line(self, line: bytes, now: float) -> None:
-        c = self._counters
-        try:
-            frame = p.parse_line(line)
-        except p.FrameError:
-            c.frames_corrupt += 1
-            return
-        try:
-            typed = p.decode_firmware(frame)
-        except p.FrameError:
-            c.frames_invalid += 1
-            return
-        if isinstance(typed, p.BootFrame):
-            self._gaps.reset()
-            self._unwrap.reset()
-        c.frames_dropped += self._gaps.observe(frame.seq)
-        c.frames_ok += 1
-        if isinstance(typed, p.BootFrame):
-            self._reset_cause = typed.reset_cause
-            self._boot_seen = True
-            if self._state == READY:  # the board reset under us: recover like SerialLink
-                self._lose(f"board reset ({typed.reset_cause})")
-                self._set_state(LOST)
-                self._connect()
-            elif self._state == CONNECTING and self._opened:
-                self._send_hello()  # booted (again) while we were connecting: handshake now
-            return
-        if isinstance(typed, p.VerFrame):
-            if self._state == CONNECTING and typed.ref == self._hello_ref:
-                self._accept_ver(typed)
-            return
-        if isinstance(typed, (p.AckFrame, p.NakFrame)):
-            pend = self._pending.pop(typed.ref, None)
-            if pend is None:
-                c.late_replies += 1
-                return
-            ok = isinstance(typed, p.AckFrame)
-            if ok:
-                c.acks += 1
-            else:
-                c.naks += 1
-            reason = "" if ok else typed.reason
-            pend.result = CommandResult(ok, reason, now - pend.sent_t, typed.ref,
-                                        "" if ok else f"{pend.verb} {typed.ref} refused: {reason}",
-                                        confirmed=True)
-            return
-        if isinstance(typed, p.TofFrame):
-            s: Sample = TofSample(typed.module, typed.distance_m, typed.status,
-                                  self._unwrap.unwrap_s(typed.t_ms), now, typed.seq)
-        elif isinstance(typed, p.ImuFrame):
-            s = ImuSample(typed.module, typed.roll_rad, typed.pitch_rad, typed.calib,
-                          typed.status, self._unwrap.unwrap_s(typed.t_ms), now, typed.seq)
-        else:
-            s = StatusSample(typed.fault_flags, typed.valves, typed.fills_s, typed.rx_bad,
-                             self._unwrap.unwrap_s(typed.t_ms), now, typed.seq)
-            self.last_status = s
-        self.telemetry.put(s)
-        if self._on_telemetry is not None:
-            try:
-                self._on_telemetry(s)
-            except Exception:
-                c.callback_errors += 1
-
-    def _accept_ver(self, ver: p.VerFrame) -> None:
-        if ver.proto != p.PROTOCOL_VERSION:
-            self.last_error = (f"firmware {ver.fw_version} speaks protocol {ver.proto}, "
-                               f"this host speaks {p.PROTOCOL_VERSION}")
-            self._closed = True
-            self._set_state(LOST)
-            raise LinkError(self.last_error)
-        first = self._info is None
-        self._info = LinkInfo(self.port_url, ver.proto, ver.fw_version, ver.modules,
-                              ver.actuators, ver.pulse_max_s, ver.fill_max_s, ver.watchdog_s,
-                              self._reset_cause, ver.limits)
-        if not first:
-            self._counters.reconnects += 1
-        self._hello_ref = None
-        self._next_hb = self.clock.now() + self.heartbeat_period_s
-        self._set_state(READY)
-
-    def _lose(self, reason: str) -> None:
-        self.last_error = reason
-        self._fail_pending(REASON_LINK_LOST, reason)
-
-    def _fail_pending(self, reason: str, detail: str) -> None:
-        now = self.clock.now()
-        pending, self._pending = self._pending, {}
-        if reason == REASON_LINK_LOST:
-            self._counters.lost_commands += len(pending)
-        for seq, pend in pending.items():
-            pend.result = CommandResult(False, reason, now - pend.sent_t, seq, detail)
+            data += heapq.heappop(self._rx_heap)[2]
+        if data:
+            events = self.session.receive_bytes(data, now)
+            self._send(self.session.data_to_send())
+            self._handle(events)
