@@ -45,7 +45,7 @@ def test_f08_sensor_fault_stops_inflation(robot, sensor, fault):
     first_inf_after = min((e.t_s - t_fault for e in late_inf), default=None)
     over = [e for e in s.sim.limit_log if e.kind in ("over_max", "burst")]
     detect = (s.loop.t_end - t_fault) * 1e3 if s.loop.t_end is not None else float("nan")
-    figure(f"8 {sensor} {fault}", f"move ended {status.mode!r} {detect:.0f} ms after the fault "
+    figure(f"8 {sensor} {fault}", f"move ended {str(status.mode)!r} {detect:.0f} ms after the fault "
            f"({status.reason[:60]!r}); inflations started "
            f">50 ms after the fault: {len(late_inf)}; over-limit events {len(over)}; "
            f"max length {s.sim.lengths().max() * 1e3:.1f} mm (limit {hi.max() * 1e3:.1f})")
@@ -67,7 +67,7 @@ def test_f08_ten_times_the_outlier_rate_is_gated_and_the_move_goes_on_safely(rob
     status = s.run_for(20.0)
     true_err = float(np.linalg.norm(s.sim.truth().p_tip - target))
     over = [e for e in s.sim.limit_log if e.kind in ("over_max", "burst")]
-    figure("8 tof outliers x10 rate", f"move ended {status.mode!r} in {status.elapsed_s:.1f} s, true error "
+    figure("8 tof outliers x10 rate", f"move ended {str(status.mode)!r} in {status.elapsed_s:.1f} s, true error "
            f"{true_err * 1e3:.2f} mm, over-limit events {len(over)}")
     assert status.mode == "reached" and true_err <= 3.0 * MM
     assert over == [] and np.all(s.sim.lengths() <= hi + 0.1 * MM)

@@ -74,41 +74,41 @@ class SensorChecks:
                     f"{(self.hi_physical[j] + self.implausible_m) * 1e3:.1f} mm)")
         return ""
 
-    def bends(self) -> np.ndarray:
-        """The model's actuator lengths less their module's mean, (N,) [m]: what bends it."""
-        L = self.model.lengths()
-        out = np.empty_like(L)
-        for i in range(self.geo.n_modules):
-            a, b = self.geo.offsets[i], self.geo.offsets[i + 1]
-            out[a:b] = L[a:b] - L[a:b].mean()
-        return out
+    def predicted_imu(self) -> tuple[np.ndarray, np.ndarray]:
+        """What each IMU should read if the model is right: ``(roll, pitch)``, (M,) [rad], of
+        its platform's normal in the world or in its parent platform (``imu_frame``)."""
+        pose = kin.fk_lengths(self.geo, self.model.lengths())
+        _, roll, pitch = kin.sensor_readings(self.geo, pose)
+        return np.asarray(roll, float), np.asarray(pitch, float)
 
     def frozen_imu(self, estimate, moving: bool) -> Fault | None:
-        """An IMU whose reading has not changed at all while the commanded pulses bent its
-        module, or one below it (the IMUs measure in the world), by ``frozen_bend_m``. Watched
-        while ``moving`` (elsewhere the reference follows the readings); an estimate without
-        angles is not."""
+        """An IMU whose reading has not changed at all while the commanded pulses moved what it
+        should read (the model's forward kinematics: its platform's tilt, in the world or in its
+        parent, as the IMU measures) by ``frozen_bend_m / radius`` (1.9 degrees on PETER, 30
+        steps of the BNO055's 1/16 degree). Watched while ``moving`` (elsewhere the reference
+        follows the readings); an estimate without angles is not. Bends of two modules that
+        cancel in the world frame move a world-frame IMU by nothing, and are not taken for a
+        frozen one."""
         roll = getattr(estimate, "roll", None)
         pitch = getattr(estimate, "pitch", None)
         M = self.geo.n_modules
         if roll is None or pitch is None or np.shape(roll) != (M,) or not self.model.initialised:
             return None
         roll, pitch = np.asarray(roll, float), np.asarray(pitch, float)
-        bends = self.bends()
+        roll_hat, pitch_hat = self.predicted_imu()
         ref = self._imu_ref
         if ref is None or not moving:
-            self._imu_ref = (roll.copy(), pitch.copy(), np.tile(bends, (M, 1)))
+            self._imu_ref = (roll.copy(), pitch.copy(), roll_hat.copy(), pitch_hat.copy())
             return None
-        r0, p0, B0 = ref
+        r0, p0, rh0, ph0 = ref
         changed = (roll != r0) | (pitch != p0)
         r0[changed], p0[changed] = roll[changed], pitch[changed]
-        B0[changed] = bends
+        rh0[changed], ph0[changed] = roll_hat[changed], pitch_hat[changed]
+        moved = np.maximum(np.abs(roll_hat - rh0), np.abs(pitch_hat - ph0))  # (M,) [rad]
         for i in np.flatnonzero(~changed):
-            n = self.geo.offsets[i + 1]  # actuators of modules 0..i
-            bent = float(np.max(np.abs(bends[:n] - B0[i, :n]))) if n else 0.0
-            if bent >= self.frozen_bend_m:
-                return Fault(f"sensor frozen: IMU {i + 1} gave the same reading while the pulses bent "
-                             f"the robot below it by {bent * 1e3:.1f} mm", ("imu", i + 1))
+            if moved[i] >= self.frozen_bend_m / self.geo.radius[i]:
+                return Fault(f"sensor frozen: IMU {i + 1} gave the same reading while the pulses should have "
+                             f"moved it by {np.degrees(moved[i]):.1f} degrees", ("imu", i + 1))
         return None
 
     def inconsistent(self, y: np.ndarray, commanded_m: np.ndarray) -> Fault | None:
