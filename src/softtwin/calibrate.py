@@ -158,7 +158,17 @@ class PreparedLog:
         return sum(1 for _, v, _ in self.pulses if v == Valve.INFLATE)
 
     def open_mask(self, t_s: np.ndarray, dead_s: float = 0.0, after_s: float = 0.0) -> np.ndarray:
-        """Mask (k,) bool: a valve was open at t (shifted by dead_s, extended by after_s)."""
+        """Mask (k,) bool: a valve was open at t (shifted by dead_s, extended by after_s).
+
+        Parameters
+        ----------
+        t_s : ndarray (k,) [s]
+            Times asked about.
+        dead_s : float [s]
+            Shift of every pulse (the plant's dead time; negative: earlier).
+        after_s : float [s]
+            Extension of every pulse past its end.
+        """
         m = np.zeros(np.shape(t_s), bool)
         for t0, v, d in self.pulses:
             m |= (t_s >= t0 + dead_s) & (t_s < t0 + d + dead_s + after_s)
@@ -214,7 +224,15 @@ def _fill_rises(log: PreparedLog) -> list[float]:
 
 
 def prepare_peter_log(log: StepResponseLog, sigma_rel: float = 0.029) -> PreparedLog:
-    """A PETER step-response file as a :class:`PreparedLog` (stale readings dropped)."""
+    """A PETER step-response file as a :class:`PreparedLog` (stale readings dropped).
+
+    Parameters
+    ----------
+    log : StepResponseLog
+        As :func:`softtwin.peterdata.load_step_response` read it.
+    sigma_rel : float
+        TOF noise / reading, to tell a real response and a jump from noise.
+    """
     live = log.live
     t, z = log.t_s[live], log.tof_m[live]
     pulses = log.commands()
@@ -263,7 +281,15 @@ def _check_responsive(pl: PreparedLog, sigma_rel: float) -> None:
 
 
 def pulses_from_valves(t_s: np.ndarray, valve: np.ndarray) -> list[tuple[float, int, float]]:
-    """Runs of a non-zero commanded valve state as pulses (start_s, valve, duration_s)."""
+    """Runs of a non-zero commanded valve state as pulses (start_s, valve, duration_s).
+
+    Parameters
+    ----------
+    t_s : ndarray (k,) [s]
+        Times of the valve states (the last one ends the last run).
+    valve : ndarray (k,) int
+        Commanded state from each time on: -1 vent, 0 closed, 1 inflate.
+    """
     pulses = []
     cur, start = 0, 0.0
     for ti, v in zip(np.asarray(t_s, float), np.asarray(valve, int)):
@@ -280,6 +306,13 @@ def load_softtwin_csv(path: str | Path, sigma_rel: float = 0.029) -> PreparedLog
     """Read our bench log (``t_s,valve,tof_mm``, see the module docstring).
 
     Raises ValueError for a bad header; bad lines are skipped and listed in ``issues``.
+
+    Parameters
+    ----------
+    path : str or Path
+        The CSV file.
+    sigma_rel : float
+        TOF noise / reading, to tell a real response and a jump from noise.
     """
     path = Path(path)
     text = path.read_bytes().decode("utf-8-sig", errors="replace")
@@ -362,13 +395,15 @@ def write_softtwin_csv(path: str | Path | io.TextIOBase, t_s, valve, tof_m) -> N
 
     Parameters
     ----------
+    path : str or Path or io.TextIOBase
+        The file, or an open text stream.
     t_s : ndarray (k,) [s]
         reading times.
     valve : list of (t_s, state)
         valve state changes.
     tof_m : ndarray (k,) [m]
     """
-    rows = [(float(t), None, float(z)) for t, z in zip(t_s, tof_m)]
+    rows: list[tuple[float, int | None, float | None]] = [(float(t), None, float(z)) for t, z in zip(t_s, tof_m)]
     rows += [(float(t), int(v), None) for t, v in valve]
     rows.sort(key=lambda r: (r[0], r[1] is None))
     buf = io.StringIO()
@@ -389,7 +424,32 @@ def write_softtwin_csv(path: str | Path | io.TextIOBase, t_s, valve, tof_m) -> N
 
 @dataclass
 class TofFit:
-    """Fitted TOF model, with the evidence behind it."""
+    """Fitted TOF model, with the evidence behind it.
+
+    Attributes
+    ----------
+    rate_hz : float [Hz]
+        Mean reading rate (intervals within 0.5-1.5 x the median).
+    median_rate_hz : float [Hz]
+        1 / the median interval.
+    jitter_s : float [s]
+        Standard deviation of those intervals.
+    sigma_rel : float
+        Noise / reading at rest, pooled over the logs (whole-mm quantisation removed).
+    sigma_rel_per_log : dict {log name: float}
+    outlier_prob : float
+        Share of 3-5 sigma outliers while moving (``outlier_excess_moving``, floored at 0).
+    outlier_excess_moving, outlier_excess_still : float
+        Excess share beyond 3 robust sigmas over a Gaussian, valves open / closed (may be < 0).
+    outlier_prob_se : float
+        Standard error of ``outlier_excess_moving``.
+    kurtosis_moving : float
+        Excess kurtosis of the residuals while moving (0 for a Gaussian).
+    n_rest : int
+        Readings at rest behind ``sigma_rel``.
+    n_moving : int
+        Residuals while moving behind the outlier share.
+    """
 
     rate_hz: float
     median_rate_hz: float
@@ -405,6 +465,13 @@ class TofFit:
     n_moving: int
 
     def params(self, base: SensorParams | None = None) -> SensorParams:
+        """The fitted values in a :class:`SensorParams` (rounded).
+
+        Parameters
+        ----------
+        base : SensorParams, optional
+            Values of what is not fitted (default: the package defaults).
+        """
         base = SensorParams() if base is None else base
         return replace(
             base,
@@ -434,9 +501,16 @@ def _loo_quadratic(z: np.ndarray, w: int = 3) -> tuple[np.ndarray, float]:
 
 
 def fit_tof(logs: Sequence[PreparedLog], dead_s: float = 0.04) -> TofFit:
-    """TOF rate, jitter, relative noise and outlier share from the logs (stage 2)."""
-    iv = [np.diff(lg.t_s) for lg in logs if lg.t_s.size > 2]
-    iv = np.concatenate(iv) if iv else np.zeros(0)
+    """TOF rate, jitter, relative noise and outlier share from the logs (stage 2).
+
+    Parameters
+    ----------
+    logs : sequence of PreparedLog
+    dead_s : float [s]
+        Valve-to-motion delay: readings from a pulse's start + ``dead_s`` count as moving.
+    """
+    intervals = [np.diff(lg.t_s) for lg in logs if lg.t_s.size > 2]
+    iv = np.concatenate(intervals) if intervals else np.zeros(0)
     med = float(np.median(iv)) if iv.size else 1 / 7.0
     good = iv[(iv > 0.5 * med) & (iv < 1.5 * med)]
     rate = 1.0 / float(good.mean()) if good.size else 7.0
@@ -456,7 +530,7 @@ def fit_tof(logs: Sequence[PreparedLog], dead_s: float = 0.04) -> TofFit:
         n_rest += z.size
     sigma_rel = math.sqrt(num / den) if den else 0.029
     # outliers: model-free leave-one-out residuals of a local quadratic, in noise units
-    U = {True: [], False: []}
+    U: dict[bool, list[np.ndarray]] = {True: [], False: []}
     f = 1.0
     for lg in logs:
         if lg.t_s.size < 10:
@@ -521,6 +595,13 @@ def fit_vents(logs: Sequence[PreparedLog], sigma_rel: float) -> dict:
     creep recovery that bends each vent's tail up, so it comes out faster than the plant's
     tau_out (on the plant's own synthetic logs by about 20 %). Reported, not used.
 
+    Parameters
+    ----------
+    logs : sequence of PreparedLog
+        Only responsive logs are used.
+    sigma_rel : float
+        TOF noise / reading (weights).
+
     Returns
     -------
     dict with ``tau_out_s``, ``tau_out_se_s`` (standard error), ``dead_time_s``, ``n_vents``
@@ -577,6 +658,11 @@ def fit_fill_shapes(cams: Sequence[CameraHeights]) -> dict:
     7 Hz and ~3 mm): each repetition's rows with an inflation time are fitted by
     ``L0 + S (1 - exp(-t / tau_in))`` with t the inflation time, its own L0 and S and one shared
     tau_in. (A free delay goes negative: motion starts within the first frame.)
+
+    Parameters
+    ----------
+    cams : sequence of CameraHeights
+        Only the tables in mm (``unit == "m"``) are used.
 
     Returns
     -------
@@ -815,7 +901,16 @@ def fit_actuator(
 
 
 def replay_log(params: ActuatorParams, lg: PreparedLog, rest_mm: float) -> np.ndarray:
-    """Plant prediction of the TOF readings of a log, ndarray (k,) [m], rest level ``rest_mm``."""
+    """Plant prediction of the TOF readings of a log, ndarray (k,) [m].
+
+    Parameters
+    ----------
+    params : ActuatorParams
+    lg : PreparedLog
+        Its pulses and reading times.
+    rest_mm : float [mm]
+        Rest level, in the TOF frame.
+    """
     p = replace(params, rest_length_mm=float(rest_mm), burst_length_mm=_NO_BURST)
     L, _ = replay(p, lg.pulses, lg.t_s)
     return L
@@ -828,6 +923,12 @@ def compare_models(fit: ActuatorFit, logs: Sequence[PreparedLog]) -> dict:
     first command (``*_measured_rest_mm``: how the upstream model is used, 47 mm being its
     robot's rest), and the best level for each model (``plant_mm`` with the fitted rest,
     ``linear_mm`` with its least-squares intercept). ``linear_47_mm``: the literal 47 mm.
+
+    Parameters
+    ----------
+    fit : ActuatorFit
+    logs : sequence of PreparedLog
+        Those fitted (in ``fit.rest_mm``) with a cumulative-inflation column are compared.
     """
     out: dict = {}
     acc: dict = {}
@@ -867,7 +968,25 @@ def compare_models(fit: ActuatorFit, logs: Sequence[PreparedLog]) -> dict:
 def protocol_pulses(
     fills_s: Sequence[float], t0_s: float = 8.0, hold_s: float = 4.5, vent_ratio: float = VENT_RATIO, rest_s: float = 1.5
 ) -> list[tuple[float, int, float]]:
-    """The upstream protocol: fill N, hold, vent ``vent_ratio`` N (3.5 N), rest; for each N in ``fills_s``."""
+    """The upstream protocol: fill N, hold, vent ``vent_ratio`` N (3.5 N), rest; for each N in ``fills_s``.
+
+    Parameters
+    ----------
+    fills_s : sequence of float [s]
+        Fill durations N, in order.
+    t0_s : float [s]
+        Start of the first fill.
+    hold_s : float [s]
+        Hold after each fill.
+    vent_ratio : float
+        Vent time per fill time.
+    rest_s : float [s]
+        Rest after each vent.
+
+    Returns
+    -------
+    list of (start_s, valve, duration_s)
+    """
     pulses = []
     t = t0_s
     for d in fills_s:
@@ -886,7 +1005,23 @@ def simulate_log(
     rng: np.random.Generator,
     name: str = "synthetic",
 ) -> PreparedLog:
-    """A log generated by the plant + TOF model (readings at the TOF's own times)."""
+    """A log generated by the plant + TOF model (readings at the TOF's own times).
+
+    Parameters
+    ----------
+    params : ActuatorParams
+        The plant.
+    sensors : SensorParams
+        The TOF model.
+    pulses : list of (start_s, valve, duration_s)
+        Commands, e.g. :func:`protocol_pulses`.
+    t_end_s : float [s]
+        End of the log (readings from 0.5 s on).
+    rng : numpy.random.Generator
+        Sample times and noise.
+    name : str
+        The log's name.
+    """
     from .twin.sensors import TofModel
 
     tof = TofModel(sensors)
@@ -905,7 +1040,23 @@ def simulate_log(
 
 @dataclass
 class Calibration:
-    """Result of :func:`calibrate`."""
+    """Result of :func:`calibrate`.
+
+    Attributes
+    ----------
+    actuator : ActuatorFit or None
+        None when no log shows the actuator responding to fills.
+    tof : TofFit
+    sensors : SensorParams
+        ``tof.params()``.
+    logs : list of PreparedLog
+    comparison : dict
+        :func:`compare_models` (empty without an actuator fit).
+    fills : dict or None
+        :func:`fit_fill_shapes` of the cameras, None without.
+    tof_only_tau_in : (float, float) or None [s]
+        tau_in and its standard error from the TOF alone (with cameras and ``tof_only_too``).
+    """
 
     actuator: ActuatorFit | None
     tof: TofFit
@@ -926,7 +1077,19 @@ def calibrate(
 ) -> Calibration:
     """Stages 2-4 on prepared logs (and camera fills, which then give ``tau_in_s``).
 
-    ``tof_only_too``: with cameras, also fit tau_in from the TOF alone (for comparison).
+    Parameters
+    ----------
+    logs : sequence of PreparedLog
+    cameras : sequence of CameraHeights
+        Camera-tracked fills (see :func:`fit_fill_shapes`).
+    fixed : dict {name: value}, optional
+        ``[actuator]`` keys held at these values.
+    tof_offset_mm : float [mm]
+        TOF reading at rest minus the actuator's rest length.
+    per_log : bool
+        Also fit each log alone, for the ranges.
+    tof_only_too : bool
+        With cameras, also fit tau_in from the TOF alone (for comparison).
     """
     fixed = dict(fixed or {})
     tof = fit_tof(logs)
@@ -961,7 +1124,12 @@ def _fmt(v: float) -> str:
 
 
 def format_toml(cal: Calibration) -> str:
-    """The ``[actuator]`` and ``[sensors]`` tables, ready to paste into a robot TOML."""
+    """The ``[actuator]`` and ``[sensors]`` tables, ready to paste into a robot TOML.
+
+    Parameters
+    ----------
+    cal : Calibration
+    """
     out = []
     names = ", ".join(lg.name for lg in cal.logs)
     out.append(f"# softtwin calibrate: {len(cal.logs)} log(s): {names}")
@@ -1028,6 +1196,14 @@ def plot_calibration(c: Calibration, prefix: str | Path, cameras: Sequence[Camer
     """Write ``PREFIX-replay.png``, ``PREFIX-noise.png`` (and ``PREFIX-fills.png`` with cameras).
 
     Returns the paths written. Needs matplotlib (``pip install softtwin[plot]``).
+
+    Parameters
+    ----------
+    c : Calibration
+    prefix : str or Path
+        Start of the file names (folders created).
+    cameras : sequence of CameraHeights
+        Camera fills to plot against the fitted shape.
     """
     import matplotlib
 
@@ -1166,7 +1342,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def register(subparsers) -> None:
-    """Add ``calibrate`` to the ``softtwin`` command's subparsers."""
+    """Add ``calibrate`` to the ``softtwin`` command's subparsers.
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+        What ``ArgumentParser.add_subparsers`` returned.
+    """
     p = subparsers.add_parser(
         "calibrate",
         help="fit the actuator and TOF models to logs, print [actuator]/[sensors] TOML",
@@ -1231,7 +1413,13 @@ def _run(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``softtwin calibrate [--format peter|softtwin] FILE...``; returns the exit status."""
+    """``softtwin calibrate [--format peter|softtwin] FILE...``; returns the exit status.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments (default ``sys.argv[1:]``).
+    """
     args = build_parser().parse_args(argv)
     try:
         return _run(args)

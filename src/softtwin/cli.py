@@ -30,7 +30,15 @@ def _observe(args) -> int:
 
 
 def write_atomically(path, text: str) -> None:
-    """Write a file whole or not at all (temporary file in the same folder, then rename)."""
+    """Write a file whole or not at all (temporary file in the same folder, then rename).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The file written (replaced if there).
+    text : str
+        Its whole content (UTF-8, newlines as given).
+    """
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent or ".")
     try:
@@ -50,7 +58,15 @@ _NEGATIVE_VALUE = re.compile(r"-\.?\d")
 def join_negative_values(argv, options) -> list[str]:
     """``["--target-mm", "-5,3,108"]`` -> ``["--target-mm=-5,3,108"]`` for the ``options`` that
     take one value which may start with a minus (a negative coordinate); everything else, and
-    everything after ``--``, unchanged."""
+    everything after ``--``, unchanged.
+
+    Parameters
+    ----------
+    argv : iterable of str
+        Command-line arguments.
+    options : iterable of str
+        Long options whose value may start with a minus, e.g. ``"--target-mm"``.
+    """
     options = set(options)
     argv = list(argv)
     out: list[str] = []
@@ -142,6 +158,13 @@ _NEGATIVE_VALUE_OPTIONS: set[str] = set()
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the ``softtwin`` command line; exit status (2 on a usage or data error).
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments (default ``sys.argv[1:]``).
+    """
     from .robot import RobotError
     from .sensorlog import LogError
 

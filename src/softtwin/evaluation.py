@@ -56,7 +56,15 @@ def error_table(estimate, truth) -> dict[str, dict[str, float]]:
 
 
 def format_table(table: dict, robot_length_m: float | None = None) -> str:
-    """The error table as text, in mm (and in % of the robot length when given)."""
+    """The error table as text, in mm (and in % of the robot length when given).
+
+    Parameters
+    ----------
+    table : dict
+        What :func:`error_table` returned.
+    robot_length_m : float, optional [m]
+        The robot's length: adds the Global MAE in % of it.
+    """
     head = f"{'':8s}" + "".join(f"{k.upper():>9s}" for k in TABLE_KEYS)
     lines = [head]
     for row in TABLE_ROWS:
@@ -78,7 +86,18 @@ def lengths_trajectory(geo: kin.Geometry, t, seed: int = 0, reach: float = 0.95,
 
     Parameters
     ----------
+    geo : kinematics.Geometry
+        The robot (its actuators' length limits).
     t : ndarray (T,) [s]
+        Sample times.
+    seed : int
+        Seed of the periods, phases and weights.
+    reach : float
+        Fraction of each actuator's range spanned (1: out to its limits).
+    rest_s : float [s]
+        Rest straight this long first (0: no rest).
+    ramp_s : float [s]
+        Blend from rest into the motion over this long.
 
     Returns
     -------
@@ -128,6 +147,15 @@ def zero_phase_reference(t, z, cutoff_hz: float = 0.6) -> np.ndarray:
 
     The cutoff keeps PETER's fastest real motion (a fill with tau_in = 0.93 s, -3 dB at 0.17 Hz)
     and removes most of the sensor noise (white up to 3.5 Hz at 7 Hz sampling).
+
+    Parameters
+    ----------
+    t : ndarray (K,) [s]
+        Reading times (about evenly spaced: the median spacing sets the rate).
+    z : ndarray (K,) [m]
+        Readings.
+    cutoff_hz : float [Hz]
+        -3 dB frequency of each pass.
     """
     from scipy.signal import butter, filtfilt
 
@@ -141,8 +169,19 @@ def step_lags(t, reference, filtered, starts, min_step: float = 4e-3) -> list[fl
     reference does. A step starts at a command time and ends at the reference's extremum before
     the next command; steps smaller than ``min_step`` [m] are ignored. A filter that has not
     crossed by the next command scores the whole wait (a lower bound of its lag).
+
+    Parameters
+    ----------
+    t : ndarray (K,) [s]
+        Reading times.
+    reference, filtered : ndarray (K,) [m]
+        The zero-phase reference and the filter's output at ``t``.
+    starts : array_like [s]
+        Command (step start) times.
+    min_step : float [m]
+        Smaller steps are ignored.
     """
-    lags = []
+    lags: list[float] = []
     starts = np.sort(np.asarray(starts, dtype=float))
     ends = np.append(starts[1:], t[-1])
     for s0, s1 in zip(starts, ends):
@@ -183,9 +222,9 @@ def compare_filters(logs, filters: dict) -> dict:
         sample; overall lag is the median over every step.
     """
     names = ["raw", *filters]
-    sq = {n: [] for n in names}
-    lags = {n: [] for n in names}
-    files = {}
+    sq: dict[str, list[np.ndarray]] = {n: [] for n in names}
+    lags: dict[str, list[float]] = {n: [] for n in names}
+    files: dict[str, dict[str, dict[str, float]]] = {}
     for log in logs:
         live = log.live
         t, z = log.t_s[live], log.tof_m[live]
@@ -224,6 +263,21 @@ def synthetic_run(robot, duration_s: float = 60.0, seed: int = 0, skew=None, rea
     the twin's models (``softtwin.twin.sensors``: TOF at its own ~7 Hz sample times with
     reading-proportional noise, outliers while moving and whole-mm readings; IMU at 100 Hz with
     noise, 1/16 deg steps and a constant bias per sensor), all from one seed.
+
+    Parameters
+    ----------
+    robot : Robot
+        The description (its ``sensors`` and ``twin`` tables).
+    duration_s : float [s]
+        Length of the run.
+    seed : int
+        Seed of the trajectory and of the sensor noise.
+    skew : float, optional
+        Curvature skew of the ground truth (default: the robot's ``twin.curvature_skew``).
+    reach : float
+        Fraction of each actuator's range spanned (see :func:`lengths_trajectory`).
+    rest_s : float [s]
+        Rest straight this long first.
 
     Returns
     -------
@@ -265,6 +319,23 @@ def observer_accuracy(robot, observer: str, duration_s: float = 60.0, period_s: 
     """The paper's experiment on :func:`synthetic_run`: the tip every ``period_s`` after ``settle_s``.
 
     The observer tares its IMUs on the first ``tare_s`` (the robot rests straight for 2 s).
+
+    Parameters
+    ----------
+    robot : Robot
+        The description.
+    observer : str
+        A name of :data:`softtwin.observers.OBSERVERS`.
+    duration_s : float [s]
+        Length of the run.
+    period_s : float [s]
+        Time between evaluated samples.
+    seed : int
+        Seed of the run (see :func:`synthetic_run`).
+    settle_s : float [s]
+        First evaluated instant.
+    tare_s : float [s]
+        IMU calibration window at the start (0: none).
 
     Returns
     -------

@@ -328,7 +328,7 @@ def run_experiments(robot: Robot, observers=("cc", "rigid"), duration_s: float =
     k_eval = 0
     next_eval = warmup_s + period_s
     ts, tru, reach_m, bend = [], [], [], []
-    est = {n: [] for n in observers}
+    est: dict[str, list[np.ndarray]] = {n: [] for n in observers}
     while k_eval < n_eval:
         dev.advance_to(min(next_ctrl, next_eval))
         now = clock.now()
@@ -367,7 +367,13 @@ def run_experiments(robot: Robot, observers=("cc", "rigid"), duration_s: float =
 
 
 def result_json(res: ExperimentResult) -> dict:
-    """The ``--json`` object (see docs/experiment.md)."""
+    """The ``--json`` object (see docs/experiment.md).
+
+    Parameters
+    ----------
+    res : ExperimentResult
+        What :func:`run_experiment` returned.
+    """
     return {
         "observer": res.observer,
         "samples": res.samples,
@@ -381,7 +387,13 @@ def result_json(res: ExperimentResult) -> dict:
 
 
 def format_result(res: ExperimentResult) -> str:
-    """The paper's table as text, with a header and the error-vs-reach summary."""
+    """The paper's table as text, with a header and the error-vs-reach summary.
+
+    Parameters
+    ----------
+    res : ExperimentResult
+        What :func:`run_experiment` returned.
+    """
     from .evaluation import format_table
 
     L_mm = res.robot_length_m * 1e3
@@ -472,7 +484,13 @@ def _cmd(args) -> int:
 
 
 def register(subparsers) -> argparse.ArgumentParser:
-    """Add ``experiment`` to the ``softtwin`` subcommands (``set_defaults(func=...)``)."""
+    """Add ``experiment`` to the ``softtwin`` subcommands (``set_defaults(func=...)``).
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+        What ``ArgumentParser.add_subparsers`` returned.
+    """
     from .observers import DEFAULT_OBSERVER, OBSERVERS
 
     ap = subparsers.add_parser(
@@ -498,7 +516,13 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m softtwin.experiment`` (the same as ``softtwin experiment``)."""
+    """``python -m softtwin.experiment`` (the same as ``softtwin experiment``); exit status.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments after ``experiment`` (default ``sys.argv[1:]``).
+    """
     parser = argparse.ArgumentParser(prog="softtwin")
     sub = parser.add_subparsers(dest="command", required=True)
     register(sub)

@@ -54,11 +54,25 @@ class KalmanFilter:
         self.x, self.P = math.nan, math.inf
 
     def predict(self, dt: float | None = None) -> None:
-        """x = x, P = P + Q (one step per sample; ``dt`` is ignored, as in the paper)."""
+        """x = x, P = P + Q (one step per sample, as in the paper).
+
+        Parameters
+        ----------
+        dt : float or None [s]
+            Time since the last sample; ignored.
+        """
         self.P += self.Q
 
     def update(self, z: float, t: float | None = None) -> str:
-        """Fuse one reading z [m]; returns ``initialised`` or ``accepted``."""
+        """Fuse one reading; returns ``initialised`` or ``accepted``.
+
+        Parameters
+        ----------
+        z : float [m]
+            The reading.
+        t : float or None [s]
+            Its time; ignored (the paper's filter steps once per sample).
+        """
         if not self.initialised:
             self.x, self.P = z, self.P0
             return INITIALISED
@@ -110,7 +124,13 @@ class GatedKalmanFilter:
         return self.P != math.inf
 
     def R_of(self, x: float) -> float:
-        """Measurement variance at height x: R = max(sigma_rel x, sigma_min)^2 [m^2]."""
+        """Measurement variance at a height: R = max(sigma_rel x, sigma_min)^2 [m^2].
+
+        Parameters
+        ----------
+        x : float [m]
+            The height.
+        """
         s = max(self.sigma_rel * abs(x), self.sigma_min)
         return s * s
 
@@ -119,12 +139,26 @@ class GatedKalmanFilter:
         return self.R_of(self.x) if self.initialised else math.nan
 
     def predict(self, dt: float) -> None:
-        """x = x, P = P + q dt."""
+        """x = x, P = P + q dt.
+
+        Parameters
+        ----------
+        dt : float [s]
+            Time since the last sample; none added when not positive.
+        """
         if dt > 0:
             self.P += self.q * dt
 
     def update(self, z: float, t: float) -> str:
-        """Fuse reading z [m] sampled at time t [s]; returns what was done with it."""
+        """Fuse one reading; returns what was done with it (accepted, rejected, step, initialised).
+
+        Parameters
+        ----------
+        z : float [m]
+            The reading.
+        t : float [s]
+            Its sample time.
+        """
         if not self.initialised:
             self.x, self.P, self.t = z, self.R_of(z), t
             return INITIALISED

@@ -32,12 +32,16 @@ import logging
 import math
 import threading
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from . import kinematics as kin
 from .robot import Robot
 from .viz import foxglove as viz
+
+if TYPE_CHECKING:
+    import foxglove
 
 __all__ = ["FoxgloveLive", "SENSORS_SCHEMA", "TOPICS"]
 
@@ -122,8 +126,8 @@ class FoxgloveLive:
         self.name = name
         self.max_rate_hz = float(max_rate_hz)
         self.prefix = frame_prefix
-        self.server = None
-        self.context = None
+        self.server: foxglove.WebSocketServer | None = None
+        self.context: foxglove.Context | None = None
         self.channels: dict = {}
         self.published = 0
         self._last_t = -math.inf
@@ -132,7 +136,12 @@ class FoxgloveLive:
 
     # --- life cycle ----------------------------------------------------------------------------
     def start(self, port: int = 8765) -> int:
-        """Start the WebSocket server on ``port`` (0 = any free one); return the port used.
+        """Start the WebSocket server; return the port used.
+
+        Parameters
+        ----------
+        port : int
+            TCP port to listen on (0: any free one).
 
         Raises
         ------
@@ -188,6 +197,13 @@ class FoxgloveLive:
 
     # --- publishing ----------------------------------------------------------------------------
     def frame(self, name: str) -> str:
+        """The frame id of ``name`` for this robot (``frame_prefix`` + ``name``).
+
+        Parameters
+        ----------
+        name : str
+            Frame name, e.g. ``"world"``.
+        """
         return f"{self.prefix}{name}"
 
     def publish(self, estimate, robot: Robot | None = None, *, tof_m=None, target=None,

@@ -49,7 +49,12 @@ def _sinc(x):
 
 
 def rot_x(a):
-    """Rotations about X, shape (..., 3, 3), for angles a (...) [rad]."""
+    """Rotations about X, shape (..., 3, 3).
+
+    Parameters
+    ----------
+    a : array_like (...) [rad]
+    """
     a = np.asarray(a, dtype=float)
     c, s = np.cos(a), np.sin(a)
     o, z = np.ones_like(a), np.zeros_like(a)
@@ -57,7 +62,12 @@ def rot_x(a):
 
 
 def rot_y(a):
-    """Rotations about Y, shape (..., 3, 3), for angles a (...) [rad]."""
+    """Rotations about Y, shape (..., 3, 3).
+
+    Parameters
+    ----------
+    a : array_like (...) [rad]
+    """
     a = np.asarray(a, dtype=float)
     c, s = np.cos(a), np.sin(a)
     o, z = np.ones_like(a), np.zeros_like(a)
@@ -65,7 +75,12 @@ def rot_y(a):
 
 
 def rot_z(a):
-    """Rotations about Z, shape (..., 3, 3), for angles a (...) [rad]."""
+    """Rotations about Z, shape (..., 3, 3).
+
+    Parameters
+    ----------
+    a : array_like (...) [rad]
+    """
     a = np.asarray(a, dtype=float)
     c, s = np.cos(a), np.sin(a)
     o, z = np.ones_like(a), np.zeros_like(a)
@@ -73,14 +88,25 @@ def rot_z(a):
 
 
 def normal_from_roll_pitch(roll, pitch):
-    """n = Rx(roll) Ry(pitch) e_z = [sin p, -sin r cos p, cos r cos p], shape (..., 3)."""
+    """n = Rx(roll) Ry(pitch) e_z = [sin p, -sin r cos p, cos r cos p], shape (..., 3).
+
+    Parameters
+    ----------
+    roll, pitch : array_like (...) [rad]
+    """
     roll, pitch = np.asarray(roll, dtype=float), np.asarray(pitch, dtype=float)
     cp = np.cos(pitch)
     return np.stack([np.sin(pitch), -np.sin(roll) * cp, np.cos(roll) * cp], axis=-1)
 
 
 def roll_pitch_from_normal(n):
-    """Inverse of :func:`normal_from_roll_pitch`: (roll, pitch) [rad] of unit normals (..., 3)."""
+    """Inverse of :func:`normal_from_roll_pitch`: (roll, pitch) [rad], each (...).
+
+    Parameters
+    ----------
+    n : array_like (..., 3)
+        Unit normals.
+    """
     n = np.asarray(n, dtype=float)
     pitch = np.arcsin(np.clip(n[..., 0], -1.0, 1.0))  # n_x = sin(pitch)
     roll = np.arctan2(-n[..., 1], n[..., 2])  # n_y / n_z = -tan(roll)
@@ -92,6 +118,11 @@ def bend_rotation(kx, ky):
 
     R = Rz(phi) Ry(theta) Rz(-phi), computed by Rodrigues about the axis w = [-k_y, k_x, 0]
     so that it is smooth through theta = 0. Shape (..., 3, 3).
+
+    Parameters
+    ----------
+    kx, ky : array_like (...) [rad]
+        Curvature vector times arc length: the bend angle theta along [cos phi, sin phi].
     """
     kx, ky = np.asarray(kx, dtype=float), np.asarray(ky, dtype=float)
     theta = np.hypot(kx, ky)
@@ -113,7 +144,13 @@ def bend_rotation(kx, ky):
 
 
 def curvature_from_normal(n_rel):
-    """Curvature vector (k_x, k_y) of the no-twist bend taking e_z to n_rel (..., 3)."""
+    """Curvature vector (k_x, k_y) [rad] of the no-twist bend taking e_z to a normal.
+
+    Parameters
+    ----------
+    n_rel : array_like (..., 3)
+        Unit normal, in the frame the bend starts from.
+    """
     n_rel = np.asarray(n_rel, dtype=float)
     theta = np.arccos(np.clip(n_rel[..., 2], -1.0, 1.0))
     sc = _sinc(theta)
@@ -126,6 +163,19 @@ def arc_position(s, kx, ky, skew=0.0):
     ``skew`` = c of the VC model (0 = constant curvature). With q(sigma) = sigma + c (sigma^2 - sigma)
     the bend angle at sigma = u / s is theta q(sigma), and
     p = s [k_x I, k_y I, J], I = int_0^1 q sinc(theta q) dsigma, J = int_0^1 cos(theta q) dsigma.
+
+    Parameters
+    ----------
+    s : array_like (...) [m]
+        Arc length.
+    kx, ky : array_like (...) [rad]
+        Curvature vector (see :func:`bend_rotation`).
+    skew : float or array_like (...)
+        c of the VC model.
+
+    Returns
+    -------
+    ndarray (..., 3) [m]
     """
     s, kx, ky = (np.asarray(v, dtype=float) for v in (s, kx, ky))
     theta = np.hypot(kx, ky)
@@ -171,7 +221,13 @@ class Geometry:
     tool_offset: float
 
     @classmethod
-    def of(cls, robot: Robot) -> "Geometry":
+    def of(cls, robot: Robot) -> Geometry:
+        """The arrays of a robot description.
+
+        Parameters
+        ----------
+        robot : Robot
+        """
         mods = robot.modules
         counts = tuple(m.actuators for m in mods)
         offsets = tuple(int(x) for x in np.concatenate([[0], np.cumsum(counts)]))
@@ -205,11 +261,25 @@ class Geometry:
         return lo, hi
 
     def module_lengths(self, lengths, i):
-        """Module i's slice of flat lengths (..., N) -> (..., n_i)."""
+        """Module i's slice of flat lengths, (..., n_i).
+
+        Parameters
+        ----------
+        lengths : array_like (..., N)
+            All actuators, modules in order.
+        i : int
+            0-based module.
+        """
         return np.asarray(lengths)[..., self.offsets[i] : self.offsets[i + 1]]
 
     def anchors(self, i) -> np.ndarray:
-        """Actuator attachment points p_j of module i, shape (n_i, 3) [m]."""
+        """Actuator attachment points p_j of a module, shape (n_i, 3) [m].
+
+        Parameters
+        ----------
+        i : int
+            0-based module.
+        """
         r = self.radius[i]
         return np.stack([r * self.cos_a[i], r * self.sin_a[i], np.zeros(self.counts[i])], axis=-1)
 
@@ -218,6 +288,13 @@ class Geometry:
 
         Inverts l_j = s - r (k_x cos a_j + k_y sin a_j) exactly (least squares when n > 3):
         s = mean(l), k_x = -2 / (n r) sum l_j cos a_j, k_y = -2 / (n r) sum l_j sin a_j.
+
+        Parameters
+        ----------
+        lengths : array_like (..., n_i) [m]
+            Module i's actuator lengths.
+        i : int
+            0-based module.
         """
         l = np.asarray(lengths, dtype=float)
         n, r = self.counts[i], self.radius[i]
@@ -227,7 +304,13 @@ class Geometry:
         return s, kx, ky
 
     def arcs_from_lengths(self, lengths):
-        """(s, k_x, k_y) of every module, each (..., M), from flat lengths (..., N)."""
+        """(s [m], k_x [rad], k_y [rad]) of every module, each (..., M).
+
+        Parameters
+        ----------
+        lengths : array_like (..., N) [m]
+            All actuators, modules in order.
+        """
         if self._uniform:
             n = self.counts[0]
             l = np.asarray(lengths, dtype=float).reshape(np.shape(lengths)[:-1] + (self.n_modules, n))
@@ -243,7 +326,17 @@ class Geometry:
         return len(set(self.counts)) == 1
 
     def lengths_from_arc(self, s, kx, ky, i):
-        """Actuator lengths (..., n_i) of module i: l_j = s - r (k_x cos a_j + k_y sin a_j)."""
+        """Actuator lengths (..., n_i) [m] of module i: l_j = s - r (k_x cos a_j + k_y sin a_j).
+
+        Parameters
+        ----------
+        s : array_like (...) [m]
+            Arc length.
+        kx, ky : array_like (...) [rad]
+            Curvature vector.
+        i : int
+            0-based module.
+        """
         s, kx, ky = (np.asarray(v, dtype=float)[..., None] for v in (s, kx, ky))
         return s - self.radius[i] * (kx * self.cos_a[i] + ky * self.sin_a[i])
 
@@ -276,7 +369,13 @@ class Pose:
         return self.R_upper[..., :, 2]
 
     def platform(self, k: int) -> np.ndarray:
-        """Position (..., 3) of upper platform k (0-based), or of the tip for k == M."""
+        """Position (..., 3) [m] of an upper platform, or of the tip.
+
+        Parameters
+        ----------
+        k : int
+            0-based upper platform; M: the tip.
+        """
         return self.p_tip if k == self.p_upper.shape[-2] else self.p_upper[..., k, :]
 
 
@@ -333,6 +432,7 @@ def rigid_from_sensors(geo: Geometry, h, roll, pitch) -> Pose:
 
     Parameters
     ----------
+    geo : Geometry
     h : ndarray (..., M) [m]
         TOF heights (reading - tof_offset).
     roll, pitch : ndarray (..., M) [rad]
@@ -366,6 +466,14 @@ def cc_from_sensors(geo: Geometry, h, roll, pitch) -> Pose:
     The TOF measures along B_i's z axis to the plane of U_i: with n = U_i's normal in B_i and
     p = s f(k) the arc end, h = (n . p) / n_z = s sin(theta) / (theta cos(theta)), hence
     s = h cos(theta) / sinc(theta); the curvature vector follows from n (no twist).
+
+    Parameters
+    ----------
+    geo : Geometry
+    h : ndarray (..., M) [m]
+        TOF heights (reading - tof_offset).
+    roll, pitch : ndarray (..., M) [rad]
+        IMU angles, in the world or in B_i according to each module's ``imu_frame``.
     """
     h, roll, pitch = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (h, roll, pitch)))
     batch = h.shape[:-1]
@@ -382,9 +490,15 @@ def cc_from_sensors(geo: Geometry, h, roll, pitch) -> Pose:
 
 
 def fk_lengths(geo: Geometry, lengths, skew=0.0) -> Pose:
-    """Forward kinematics from actuator lengths (..., N) [m] (CC, or VC with ``skew`` != 0).
+    """Forward kinematics from actuator lengths (CC, or VC with ``skew`` != 0).
 
-    ``skew`` is a scalar or one value per module (M,).
+    Parameters
+    ----------
+    geo : Geometry
+    lengths : array_like (..., N) [m]
+        All actuators, modules in order.
+    skew : float or array_like (M,)
+        c of the VC model, for all modules or one per module.
     """
     lengths = np.asarray(lengths, dtype=float)
     batch = lengths.shape[:-1]
@@ -395,6 +509,12 @@ def fk_lengths(geo: Geometry, lengths, skew=0.0) -> Pose:
 
 def sensor_readings(geo: Geometry, pose: Pose):
     """Ideal sensor readings of a pose: what a noise-free TOF and IMU of each module report.
+
+    Parameters
+    ----------
+    geo : Geometry
+    pose : Pose
+        Batched (...).
 
     Returns
     -------
@@ -457,12 +577,15 @@ def inverse_kinematics(
 
     Parameters
     ----------
+    geo : Geometry
     target : array_like (3,) [m]
     platform : int, optional
         0-based upper platform index; None or M = the tip.
     initial : ndarray (N,) [m], optional
     tolerance : float [m]
         Success when the residual is below it (default 0.1 mm).
+    max_iterations : int
+        Give up (``success`` False) after this many steps.
     """
     M = geo.n_modules
     k = M if platform is None else int(platform)
@@ -608,8 +731,15 @@ class Chain1:
         self.height = [float(v) for v in geo.height]
 
     def run(self, inputs, upto: int | None = None) -> int:
-        """Bring modules ``0 .. upto-1`` up to date with ``inputs`` (one tuple of floats per
-        module, compared exactly); returns how many modules were computed."""
+        """Bring modules ``0 .. upto-1`` up to date; returns how many modules were computed.
+
+        Parameters
+        ----------
+        inputs : sequence of tuple of float (M,)
+            One input tuple per module (compared exactly), e.g. :func:`sensor_inputs_1`'s rows.
+        upto : int, optional
+            Modules to bring up to date (default all M).
+        """
         M = self.geo.n_modules
         upto = M if upto is None else min(int(upto), M)
         keys, rows = self.keys, self.rows
@@ -640,7 +770,13 @@ class Chain1:
         return upto - k
 
     def pose(self, inputs) -> Pose:
-        """The whole chain's :class:`Pose` for ``inputs`` (recomputing what changed)."""
+        """The whole chain's :class:`Pose` (recomputing what changed), unbatched.
+
+        Parameters
+        ----------
+        inputs : sequence of tuple of float (M,)
+            One input tuple per module.
+        """
         self.run(inputs)
         rows = self.rows
         lengths: list = []
@@ -651,7 +787,25 @@ class Chain1:
 
 
 def cc_local_1(geo: Geometry, i: int, R_B, h: float, roll: float, pitch: float):
-    """Constant-curvature module i from its TOF height and IMU angles (a :class:`Chain1` link)."""
+    """Constant-curvature module i from its TOF height and IMU angles (a :class:`Chain1` link).
+
+    Parameters
+    ----------
+    geo : Geometry
+    i : int
+        0-based module.
+    R_B : list of list of float (3, 3)
+        World orientation of the module's lower platform.
+    h : float [m]
+        TOF height (reading - tof_offset).
+    roll, pitch : float [rad]
+        IMU angles.
+
+    Returns
+    -------
+    R_rel (3, 3), p_rel (3,) [m], lengths (n_i,) [m] : nested lists
+        The upper platform in the lower one's frame, and the actuator lengths.
+    """
     cp = math.cos(pitch)
     n = [math.sin(pitch), -math.sin(roll) * cp, math.cos(roll) * cp]
     if geo.imu_world[i]:
@@ -677,7 +831,25 @@ def cc_local_1(geo: Geometry, i: int, R_B, h: float, roll: float, pitch: float):
 
 
 def rigid_local_1(geo: Geometry, i: int, R_B, h: float, roll: float, pitch: float):
-    """The paper's rigid module i from its TOF height and IMU angles (a :class:`Chain1` link)."""
+    """The paper's rigid module i from its TOF height and IMU angles (a :class:`Chain1` link).
+
+    Parameters
+    ----------
+    geo : Geometry
+    i : int
+        0-based module.
+    R_B : list of list of float (3, 3)
+        World orientation of the module's lower platform.
+    h : float [m]
+        TOF height (reading - tof_offset).
+    roll, pitch : float [rad]
+        IMU angles.
+
+    Returns
+    -------
+    R_rel (3, 3), p_rel (3,) [m], lengths (n_i,) [m] : nested lists
+        The upper platform in the lower one's frame, and the actuator lengths.
+    """
     R = _rxry(roll, pitch)
     if geo.imu_world[i]:
         R = _mat_mul([[R_B[0][k], R_B[1][k], R_B[2][k]] for k in range(3)], R)  # R_B^T R
@@ -691,7 +863,13 @@ def rigid_local_1(geo: Geometry, i: int, R_B, h: float, roll: float, pitch: floa
 
 
 def sensor_inputs_1(h, roll, pitch) -> list | None:
-    """Per-module input tuples ``(h, roll, pitch)`` for :class:`Chain1`; None if any is not finite."""
+    """Per-module input tuples ``(h, roll, pitch)`` for :class:`Chain1`; None if any is not finite.
+
+    Parameters
+    ----------
+    h : sequence of float (M,) [m]
+    roll, pitch : sequence of float (M,) [rad]
+    """
     rows = list(zip(map(float, h), map(float, roll), map(float, pitch)))
     for row in rows:
         for v in row:
@@ -701,7 +879,14 @@ def sensor_inputs_1(h, roll, pitch) -> list | None:
 
 
 def cc_from_sensors_1(geo: Geometry, h, roll, pitch) -> Pose:
-    """:func:`cc_from_sensors` for one sample (h, roll, pitch: sequences of M floats)."""
+    """:func:`cc_from_sensors` for one sample.
+
+    Parameters
+    ----------
+    geo : Geometry
+    h : sequence of float (M,) [m]
+    roll, pitch : sequence of float (M,) [rad]
+    """
     rows = sensor_inputs_1(h, roll, pitch)
     if rows is None:
         return cc_from_sensors(geo, np.asarray(h, float), np.asarray(roll, float), np.asarray(pitch, float))  # NaN rules
@@ -709,7 +894,14 @@ def cc_from_sensors_1(geo: Geometry, h, roll, pitch) -> Pose:
 
 
 def rigid_from_sensors_1(geo: Geometry, h, roll, pitch) -> Pose:
-    """:func:`rigid_from_sensors` for one sample (h, roll, pitch: sequences of M floats)."""
+    """:func:`rigid_from_sensors` for one sample.
+
+    Parameters
+    ----------
+    geo : Geometry
+    h : sequence of float (M,) [m]
+    roll, pitch : sequence of float (M,) [rad]
+    """
     rows = sensor_inputs_1(h, roll, pitch)
     if rows is None:
         return rigid_from_sensors(geo, np.asarray(h, float), np.asarray(roll, float), np.asarray(pitch, float))

@@ -157,7 +157,17 @@ class LegacyLink(_LinkBase):
 
     @staticmethod
     def valve(module: int, actuator: int, actuators_per_module: int = 3) -> int:
-        """Legacy valve number (0-based across modules) of ``module`` (1-based) ``actuator``."""
+        """Legacy valve number (0-based across modules) of an actuator.
+
+        Parameters
+        ----------
+        module : int
+            1-based module index.
+        actuator : int
+            0-based actuator index within the module.
+        actuators_per_module : int
+            3 on PETER.
+        """
         return (module - 1) * actuators_per_module + actuator
 
     def open(self, wait_s: float | None = None) -> bool:
@@ -180,7 +190,13 @@ class LegacyLink(_LinkBase):
         return self.wait_state(READY, self.boot_s + 1.0 if wait_s is None else wait_s)
 
     def close(self, timeout_s: float = 1.0) -> None:
-        """Stop the threads and close the port (every pulse ends by itself). Idempotent."""
+        """Stop the threads and close the port (every pulse ends by itself). Idempotent.
+
+        Parameters
+        ----------
+        timeout_s : float [s]
+            Longest wait for each thread to end.
+        """
         with self._lock:
             if self._closed:
                 return
@@ -197,7 +213,18 @@ class LegacyLink(_LinkBase):
         """Send ``f,<valve>,<ms>``: fill one actuator for ``duration_s`` [s] (unconfirmed).
 
         Refused without sending: out of range (``RANGE``), past ``fill_max_s`` (``LIMIT``),
-        while the host-side ESTOP is latched (``FAULT``). ``timeout_s`` is ignored (no answer).
+        while the host-side ESTOP is latched (``FAULT``).
+
+        Parameters
+        ----------
+        module : int
+            1-based module index.
+        actuator : int
+            0-based actuator index within the module.
+        duration_s : float [s]
+            Pulse length, rounded to the nearest ms; up to ``pulse_max_s``.
+        timeout_s : float [s], optional
+            Ignored (the legacy firmware does not answer).
         """
         ms, idx, err = self._check("f", module, actuator, duration_s)
         if err is not None:
@@ -223,6 +250,17 @@ class LegacyLink(_LinkBase):
 
         Refused without sending when shorter than ``min_vent_ratio`` times the last fill of
         that actuator (reason ``RANGE``), or out of range.
+
+        Parameters
+        ----------
+        module : int
+            1-based module index.
+        actuator : int
+            0-based actuator index within the module.
+        duration_s : float [s]
+            Pulse length, rounded to the nearest ms; up to ``pulse_max_s``.
+        timeout_s : float [s], optional
+            Ignored (the legacy firmware does not answer).
         """
         ms, idx, err = self._check("e", module, actuator, duration_s)
         if err is not None:
@@ -241,13 +279,25 @@ class LegacyLink(_LinkBase):
         return result
 
     def close_all(self, timeout_s: float | None = None) -> CommandResult:
-        """Unsupported: the legacy firmware cannot close a valve; pulses end by themselves."""
+        """Unsupported: the legacy firmware cannot close a valve; pulses end by themselves.
+
+        Parameters
+        ----------
+        timeout_s : float [s], optional
+            Ignored (the legacy firmware does not answer).
+        """
         return CommandResult(False, REASON_UNSUPPORTED, detail=(
             "the legacy firmware has no close command; every pulse ends by itself within "
             f"{self._info.pulse_max_s:g} s"))
 
     def estop(self, timeout_s: float | None = None) -> CommandResult:
-        """Vent every actuator for ``pulse_max_s`` and latch a host-side ESTOP (unconfirmed)."""
+        """Vent every actuator for ``pulse_max_s`` and latch a host-side ESTOP (unconfirmed).
+
+        Parameters
+        ----------
+        timeout_s : float [s], optional
+            Ignored (the legacy firmware does not answer).
+        """
         with self._lock:
             self._estop_latched = True
         ms = self.limits.pulse_max_ms
@@ -265,7 +315,13 @@ class LegacyLink(_LinkBase):
                              "firmware sends no acknowledgement", confirmed=False)
 
     def reset_faults(self, timeout_s: float | None = None) -> CommandResult:
-        """Clear the host-side ESTOP latch (the board has none)."""
+        """Clear the host-side ESTOP latch (the board has none).
+
+        Parameters
+        ----------
+        timeout_s : float [s], optional
+            Ignored (the legacy firmware does not answer).
+        """
         with self._lock:
             if self._closed:
                 return CommandResult(False, REASON_CLOSED, detail="the link is closed")
@@ -273,7 +329,15 @@ class LegacyLink(_LinkBase):
         return CommandResult(True, "", detail="host-side ESTOP latch cleared", confirmed=True)
 
     def set_rate(self, hz: int, timeout_s: float | None = None) -> CommandResult:
-        """Set the ``M`` polling rate [Hz], 1..100 (host side)."""
+        """Set the ``M`` polling rate (host side).
+
+        Parameters
+        ----------
+        hz : int [Hz]
+            1..100 (else refused, reason ``RANGE``).
+        timeout_s : float [s], optional
+            Ignored (nothing is sent).
+        """
         if not p.RATE_MIN_HZ <= hz <= p.RATE_MAX_HZ:
             return CommandResult(False, p.RANGE, detail=f"rate {hz} Hz outside "
                                  f"{p.RATE_MIN_HZ}..{p.RATE_MAX_HZ}")

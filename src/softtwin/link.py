@@ -109,13 +109,35 @@ class _LinkBase:
         return c
 
     def wait_state(self, state: str, timeout_s: float) -> bool:
-        """Wait until the link is in ``state`` (True) or ``timeout_s`` [s] passed (False)."""
+        """Wait until the link is in ``state`` (True) or ``timeout_s`` passed (False).
+
+        Parameters
+        ----------
+        state : str
+            ``connecting``, ``ready``, ``lost`` or ``closed``.
+        timeout_s : float [s]
+            longest wait.
+        """
         with self._state_cv:
             return self._state_cv.wait_for(lambda: self._state == state, timeout=timeout_s)
 
     def get_telemetry(self, timeout_s: float | None = 0.0) -> Sample | None:
-        """Oldest queued sample, waiting up to ``timeout_s`` [s]; None when none came."""
+        """Oldest queued sample, waiting up to ``timeout_s`` for one; None when none came.
+
+        Parameters
+        ----------
+        timeout_s : float or None [s]
+            longest wait (0: none; None: forever).
+        """
         return self.telemetry.get(timeout_s)
+
+    def open(self, wait_s: float | None = None) -> bool:  # pragma: no cover - overridden
+        """Start the link and wait until it is ready (each link's own)."""
+        raise NotImplementedError
+
+    def close(self, timeout_s: float = 1.0) -> None:  # pragma: no cover - overridden
+        """Stop the link and close the port (each link's own)."""
+        raise NotImplementedError
 
     def __enter__(self):
         if not self.open():

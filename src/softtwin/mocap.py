@@ -147,10 +147,24 @@ class MotiveTake:
         return float(1.0 / np.median(dt)) if dt.size else math.nan
 
     def names(self, kind: str | None = None) -> list[str]:
+        """The tracks' names, in file order.
+
+        Parameters
+        ----------
+        kind : str, optional
+            Only tracks of this type (``"Rigid Body"``, ``"Marker"``, ...); default all.
+        """
         return [tr.name for tr in self.tracks if kind is None or tr.kind == kind]
 
     def track(self, name: str, kind: str | None = None) -> RigidBodyTrack:
         """The track called ``name`` (rigid bodies first, then markers).
+
+        Parameters
+        ----------
+        name : str
+            The track's name in Motive.
+        kind : str, optional
+            Only a track of this type (``"Rigid Body"``, ``"Marker"``, ...).
 
         Raises
         ------
@@ -171,6 +185,13 @@ def _cells(line: str) -> list[str]:
 
 def parse_motive_csv(text: str, source: str = "<motive>") -> MotiveTake:
     """Parse the text of a Motive CSV export (see the module docstring).
+
+    Parameters
+    ----------
+    text : str
+        The whole export.
+    source : str
+        Named in errors (the file).
 
     Raises
     ------
@@ -305,6 +326,11 @@ def _rotation(vals, cols: dict, rot_type: str, source: str) -> np.ndarray | None
 def read_motive_csv(path) -> MotiveTake:
     """Read a Motive CSV export (see :func:`parse_motive_csv`).
 
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The CSV file.
+
     Raises
     ------
     MocapError
@@ -357,8 +383,16 @@ def axis_matrix(spec: str = "y-up") -> np.ndarray:
 def to_robot(p_motive_m, axes: str = "y-up", calibration=None) -> np.ndarray:
     """Motive positions (..., 3) [m] -> the robot's world frame [m].
 
-    p_robot = R (A p_motive) + t with A from :func:`axis_matrix` and (R, t) the calibration
-    (a 4x4 homogeneous matrix or an ``(R, t)`` pair; default identity).
+    p_robot = R (A p_motive) + t with A from :func:`axis_matrix` and (R, t) the calibration.
+
+    Parameters
+    ----------
+    p_motive_m : array_like (..., 3) [m]
+        Positions in Motive's frame.
+    axes : str
+        The axis mapping (see :func:`axis_matrix`).
+    calibration : ndarray (4, 4) or (R, t), optional
+        A homogeneous matrix or an ``(R (3, 3), t (3,) [m])`` pair; default identity.
     """
     p = np.asarray(p_motive_m, float) @ axis_matrix(axes).T
     if calibration is None:
@@ -411,6 +445,17 @@ def calibration_from_body(take: MotiveTake, name: str, axes: str = "y-up",
     pivot at the base centre; ``offset_m`` is where the base centre is in the body's frame
     (robot axes, m) when the pivot is elsewhere, e.g. (0, 0, -0.005) for a pivot 5 mm above it.
 
+    Parameters
+    ----------
+    take : MotiveTake
+        The take.
+    name : str
+        The base's rigid body.
+    axes : str
+        The axis mapping (see :func:`axis_matrix`).
+    offset_m : array_like (3,) [m]
+        The base centre in the body's frame (robot axes).
+
     Returns
     -------
     (R, t)
@@ -441,6 +486,21 @@ def resample(t_src, x_src, t_dst, max_gap_s: float = 0.05) -> np.ndarray:
     """Linear interpolation of x_src (T, D) at t_dst, NaN inside gaps longer than ``max_gap_s``.
 
     NaN rows of x_src (occlusions) are gaps; an instant outside the source's span is NaN.
+
+    Parameters
+    ----------
+    t_src : array_like (T,) [s]
+        Source times, increasing.
+    x_src : array_like (T, ...)
+        Source values.
+    t_dst : array_like (K,) [s]
+        Times wanted.
+    max_gap_s : float [s]
+        Longest gap interpolated over.
+
+    Returns
+    -------
+    ndarray (K, ...)
     """
     t_src = np.asarray(t_src, float)
     x = np.asarray(x_src, float)
@@ -472,6 +532,19 @@ def estimate_time_offset(t_obs, p_obs, t_mocap, p_mocap, max_lag_s: float = 2.0,
 
     Use it when the mocap take and the sensor log were not started together:
     ``compare(..., time_offset_s=o)``.
+
+    Parameters
+    ----------
+    t_obs : array_like (T,) [s]
+    p_obs : array_like (T, 3) [m]
+        The observer's output.
+    t_mocap : array_like (S,) [s]
+    p_mocap : array_like (S, 3) [m]
+        Mocap, in the robot frame.
+    max_lag_s : float [s]
+        Offsets searched: -max_lag_s .. max_lag_s.
+    step_s : float [s]
+        Search step.
     """
     t_obs = np.asarray(t_obs, float)
     p_obs = np.asarray(p_obs, float)
@@ -493,7 +566,13 @@ def estimate_time_offset(t_obs, p_obs, t_mocap, p_mocap, max_lag_s: float = 2.0,
 # ---------------------------------------------------------------------------------------------
 
 def read_pose_csv(path_or_text) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Read ``softtwin observe``'s output: (t (T,) [s], tip (T, 3) [m], platforms (T, M, 3) [m])."""
+    """Read ``softtwin observe``'s output: (t (T,) [s], tip (T, 3) [m], platforms (T, M, 3) [m]).
+
+    Parameters
+    ----------
+    path_or_text : str or os.PathLike
+        The CSV file, or its text (when it starts with the ``t_s`` header).
+    """
     p = Path(path_or_text) if not str(path_or_text).lstrip().startswith("t_s") else None
     text = p.read_text(encoding="utf-8") if p is not None else str(path_or_text)
     src = str(p) if p is not None else "<pose csv>"
@@ -544,9 +623,11 @@ def compare(t_obs, p_obs, t_mocap, p_mocap, *, period_s: float | None = 0.1, tim
 
     Parameters
     ----------
-    t_obs : (T,) [s], p_obs : (T, 3) [m]
+    t_obs : array_like (T,) [s]
+    p_obs : array_like (T, 3) [m]
         The observer's output.
-    t_mocap : (S,) [s], p_mocap : (S, 3) [m]
+    t_mocap : array_like (S,) [s]
+    p_mocap : array_like (S, 3) [m]
         Mocap, already in the robot frame (:func:`to_robot`); NaN where occluded.
     period_s : float [s] or None
         Sample the observer every ``period_s`` (the paper: 0.1 s); None: every observer row.
@@ -576,7 +657,17 @@ def compare(t_obs, p_obs, t_mocap, p_mocap, *, period_s: float | None = 0.1, tim
 
 
 def format_comparison(cmp: Comparison, robot_length_m: float | None = None, title: str = "") -> str:
-    """The table as ``softtwin experiment`` prints it, with the sample count."""
+    """The table as ``softtwin experiment`` prints it, with the sample count.
+
+    Parameters
+    ----------
+    cmp : Comparison
+        What :func:`compare` returned.
+    robot_length_m : float, optional [m]
+        The robot's length, for the error in % of it.
+    title : str
+        First words of the header (default "observer vs motion capture").
+    """
     head = title or "observer vs motion capture"
     return (f"{head}: {cmp.t.size} instants ({cmp.skipped} left out), time offset {cmp.time_offset_s + 0.0:+.3f} s\n"
             + format_table(cmp.table, robot_length_m))
@@ -587,7 +678,13 @@ def format_comparison(cmp: Comparison, robot_length_m: float | None = None, titl
 # ---------------------------------------------------------------------------------------------
 
 def register(subparsers) -> argparse.ArgumentParser:
-    """Add a ``mocap`` subcommand (optional: the lead may wire it into ``softtwin``)."""
+    """Add the ``mocap`` subcommand to ``softtwin``'s subparsers.
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+        What ``ArgumentParser.add_subparsers`` returned.
+    """
     p = subparsers.add_parser("mocap", help="compare an observer's output with an OptiTrack Motive CSV take",
                               description="Read a Motive CSV export, put a tracked body into the robot's "
                               "frame and print the paper's error table against `softtwin observe`'s output.")
@@ -619,7 +716,7 @@ def _cmd(args) -> int:
     body = args.body or next(iter(take.names("Rigid Body")), None)
     if body is None:
         raise MocapError(f"{args.take}: no rigid body: give --body NAME")
-    cal = None
+    cal: tuple[np.ndarray, np.ndarray] | np.ndarray | None = None  # (R, t) or a 4x4 matrix
     if args.base:
         cal = calibration_from_body(take, args.base, args.axes)
     elif args.calibration:
@@ -642,7 +739,13 @@ def _cmd(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m softtwin.mocap TAKE.csv OBSERVED.csv [options]``."""
+    """``python -m softtwin.mocap TAKE.csv OBSERVED.csv [options]``; exit status.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments (default ``sys.argv[1:]``).
+    """
     p = argparse.ArgumentParser(prog="python -m softtwin.mocap", description=__doc__.splitlines()[0])
     _arguments(p)
     args = p.parse_args(argv)

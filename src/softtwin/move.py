@@ -30,11 +30,15 @@ import json
 import math
 import sys
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .control import ClosedLoop, MoveStatus, PIDLoop
 from .robot import Robot
+
+if TYPE_CHECKING:
+    from .observers import Estimate
 
 __all__ = ["TARE_S", "NEGATIVE_VALUE_OPTIONS", "SensorFeed", "SimSession", "MoveResult", "parse_target_mm",
            "register", "run", "main"]
@@ -73,7 +77,7 @@ class SensorFeed:
         M = robot.n_modules
         self.M = M
         self.health = SensorHealth(M)
-        self._estimate = None
+        self._estimate: Estimate | None = None
         # the latest OK readings as they came (TOF with its offset), and their sample time:
         # what a new observer is primed with (:meth:`replace_observer`, as the server does)
         self.tof_raw = np.full(M, np.nan)
@@ -82,7 +86,13 @@ class SensorFeed:
         self.t_raw = -math.inf
 
     def on_sample(self, s) -> None:
-        """Telemetry callback: one :class:`~softtwin.link.TofSample` / ``ImuSample`` / ``StatusSample``."""
+        """Telemetry callback: feed the observer one valid reading.
+
+        Parameters
+        ----------
+        s : softtwin.link.TofSample or ImuSample or StatusSample
+            One telemetry frame (a ``StatusSample`` is ignored).
+        """
         from .link import ImuSample, TofSample
 
         if isinstance(s, TofSample):
@@ -111,7 +121,15 @@ class SensorFeed:
         after a ``set_geometry`` (``RobotService._rebuild_observer``): a new observer (default:
         one of the same kind, ``make_observer(name, robot)``), primed with the old filters' heights
         (where they have one; else the latest readings) and the latest IMU angles, so that the pose
-        stays known; the sensors' validity and freshness are kept."""
+        stays known; the sensors' validity and freshness are kept.
+
+        Parameters
+        ----------
+        robot : Robot
+            The new description (the same number of modules).
+        observer : softtwin.observers.Observer, optional
+            The new observer (default: one of the same kind for ``robot``).
+        """
         from .observers import OBSERVERS, make_observer
 
         if robot.n_modules != self.M:
@@ -130,7 +148,13 @@ class SensorFeed:
                                                   roll=self.roll_raw.copy(), pitch=self.pitch_raw.copy())
 
     def estimate(self, now_s: float):
-        """The latest estimate, ``valid`` only when every sensor is OK and fresh (None before any)."""
+        """The latest estimate, ``valid`` only when every sensor is OK and fresh (None before any).
+
+        Parameters
+        ----------
+        now_s : float [s]
+            Host time now (sensor freshness is judged at it).
+        """
         est = self._estimate
         if est is None:
             return None
@@ -138,8 +162,14 @@ class SensorFeed:
         return est if ok == est.valid else replace(est, valid=ok)
 
     def mark_frozen(self, suspect) -> bool:
-        """The loop stopped a move for a sensor (``MoveStatus.suspect``): that sensor is invalid
-        until its reading changes, as on the server."""
+        """The loop stopped a move for a sensor: that sensor is invalid until its reading changes,
+        as on the server; whether one was marked.
+
+        Parameters
+        ----------
+        suspect : (str, int) or None
+            ``MoveStatus.suspect``: ``("imu", m)`` or ``("module", m)``, m 1-based; None: nothing to mark.
+        """
         return self.health.mark_frozen(suspect)
 
 
@@ -207,6 +237,8 @@ class SimSession:
         Keyword arguments of :class:`~softtwin.twin.device.VirtualDevice` (``firmware_args``, ...).
     preroll_s : float [s]
         Observation before the first move.
+    tare_s : float [s]
+        IMU calibration window at the start, the twin resting straight (capped at ``preroll_s``; 0: none).
     """
 
     def __init__(self, robot: Robot, seed: int = 0, controller: str = "model", loop_args: dict | None = None,
@@ -305,7 +337,15 @@ class SimSession:
         return self.loop.update(self.now, est)
 
     def run_for(self, duration_s: float, period_s: float = LOOP_PERIOD_S) -> MoveStatus | None:
-        """Run the twin and the loop's ``update`` for ``duration_s`` [s]."""
+        """Run the twin and the loop's ``update``; the last status (None when no estimate came).
+
+        Parameters
+        ----------
+        duration_s : float [s]
+            How long, on the virtual clock.
+        period_s : float [s]
+            Loop period.
+        """
         end = self.now + duration_s
         status = None
         # the virtual clock counts whole nanoseconds: a remainder below 1 ns would advance by 0
@@ -318,7 +358,15 @@ class SimSession:
         return status
 
     def true_error(self, target_m, platform: int | None) -> float:
-        """Distance [m] of the twin's true platform position to ``target_m``."""
+        """Distance [m] of the twin's true platform position to a target.
+
+        Parameters
+        ----------
+        target_m : array_like (3,) [m]
+            The target, world frame.
+        platform : int or None
+            Upper platform of module ``platform`` (1..M); None: the tip.
+        """
         pose = self.sim.truth(self.now)
         k = self.robot.n_modules if platform is None else platform - 1
         return float(np.linalg.norm(pose.platform(k) - np.asarray(target_m, float)))
@@ -326,7 +374,19 @@ class SimSession:
     def move(self, target_m, platform: int | None = None, settle_after_s: float = 0.0,
              period_s: float = LOOP_PERIOD_S) -> MoveResult:
         """One move: start, update every ``period_s`` until it ends; optionally keep running
-        ``settle_after_s`` to measure the drift after the end."""
+        ``settle_after_s`` to measure the drift after the end.
+
+        Parameters
+        ----------
+        target_m : array_like (3,) [m]
+            The target, world frame.
+        platform : int, optional
+            Upper platform of module ``platform`` (1..M); default the tip.
+        settle_after_s : float [s]
+            Keep running this long after the end (0: not).
+        period_s : float [s]
+            Loop period.
+        """
         est = self.feed.estimate(self.now)
         res = self.loop.start(target_m, platform, self.now, est)
         if not res.ok:
@@ -355,7 +415,13 @@ class SimSession:
 
 
 def parse_target_mm(text: str) -> np.ndarray:
-    """``"X,Y,Z"`` in mm -> (3,) [m]; ValueError with the CLI's message otherwise."""
+    """``"X,Y,Z"`` in mm -> (3,) [m]; ValueError with the CLI's message otherwise.
+
+    Parameters
+    ----------
+    text : str
+        Three comma-separated numbers [mm].
+    """
     parts = [p.strip() for p in str(text).split(",")]
     try:
         if len(parts) != 3:
@@ -375,7 +441,13 @@ NEGATIVE_VALUE_OPTIONS = ("--target-mm",)
 
 
 def register(subparsers) -> argparse.ArgumentParser:
-    """Add ``softtwin move`` to the CLI's subparsers (``set_defaults(func=run)``)."""
+    """Add ``softtwin move`` to the CLI's subparsers (``set_defaults(func=run)``).
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+        What ``ArgumentParser.add_subparsers`` returned.
+    """
     p = subparsers.add_parser(
         "move",
         help="move a platform to a position in closed loop (on the twin: --sim)",
@@ -401,7 +473,13 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    """Run ``softtwin move``; returns the exit code (0 reached, 1 not, 2 bad arguments)."""
+    """Run ``softtwin move``; returns the exit code (0 reached, 1 not, 2 bad arguments).
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        Parsed by the parser of :func:`register`.
+    """
     from .robot import RobotError, default_robot_path, load_robot
 
     def bad(msg: str) -> int:
@@ -444,7 +522,13 @@ def run(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Standalone entry point (``python -m softtwin.move``; ``softtwin move`` is the same)."""
+    """Standalone entry point (``python -m softtwin.move``; ``softtwin move`` is the same).
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments after ``move`` (default ``sys.argv[1:]``).
+    """
     from .cli import join_negative_values
 
     ap = argparse.ArgumentParser(prog="softtwin")

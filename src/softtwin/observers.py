@@ -21,7 +21,9 @@ held. Until every sensor has given a first reading the pose is unknown (NaN).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -82,6 +84,11 @@ class Observer:
     #: too far): real outliers (3-5 sigma of 2.95 %, <= 15 %) stay well inside.
     H_LOW, H_HIGH, H_PAD_M = 0.4, 1.5, 0.010
 
+    # set by :meth:`reset` (declared here: :meth:`reset` also reads them, to keep the calibration)
+    t0: float
+    _tare_sum: np.ndarray
+    R_tare: np.ndarray | None
+
     def __init__(self, robot: Robot, tare_s: float = 0.0):
         self.robot = robot
         self.geo = kin.Geometry.of(robot)
@@ -91,7 +98,13 @@ class Observer:
         self.reset()
 
     def tof_plausible(self, h) -> np.ndarray:
-        """Which TOF heights (reading - offset) [m], (..., M), a module can show (NaN: True)."""
+        """Which TOF heights a module can show (NaN: True); bool, same shape.
+
+        Parameters
+        ----------
+        h : array_like (..., M) [m]
+            TOF heights (reading - offset).
+        """
         h = np.asarray(h, dtype=float)
         return ~((h < self.h_min) | (h > self.h_max))
 
@@ -100,20 +113,42 @@ class Observer:
         raise NotImplementedError
 
     def model(self, h, roll, pitch) -> kin.Pose:
-        """The kinematic model, vectorised: h, roll, pitch (..., M)."""
+        """The kinematic model, vectorised.
+
+        Parameters
+        ----------
+        h : ndarray (..., M) [m]
+            Filtered TOF heights.
+        roll, pitch : ndarray (..., M) [rad]
+            IMU angles.
+        """
         raise NotImplementedError
 
     def model_1(self, h, roll, pitch) -> kin.Pose:
-        """The same model for one sample (the online path)."""
+        """The same model for one sample (the online path).
+
+        Parameters
+        ----------
+        h : array_like (M,) [m]
+            Filtered TOF heights.
+        roll, pitch : array_like (M,) [rad]
+            IMU angles.
+        """
         raise NotImplementedError
 
     #: the model's :class:`kinematics.Chain1` link (the online path keeps the chain's prefix)
-    local_1 = None
+    local_1: ClassVar[Callable[..., Any] | None] = None
 
     # --- online ------------------------------------------------------------------------------
     def reset(self, keep_tare: bool = False) -> None:
-        """Forget the filters and the held angles. ``keep_tare``: keep the IMU calibration (its
-        window so far, its pose once taken): the same IMUs after a link reconnection."""
+        """Forget the filters and the held angles.
+
+        Parameters
+        ----------
+        keep_tare : bool
+            Keep the IMU calibration (its window so far, its pose once taken): the same IMUs
+            after a link reconnection.
+        """
         kept = (self.t0, self._tare_sum, self.R_tare) if keep_tare else None
         M = self.geo.n_modules
         self.filters = [self.make_filter() for _ in range(M)]
@@ -165,8 +200,13 @@ class Observer:
     def filtered_readings(self, fallback=None) -> np.ndarray:
         """The TOF filters' heights as readings again (height + offset), (M,) [m]: what a new
         observer (an edited description) starts from, instead of one raw, noisy reading (2.95 %
-        of the distance: 1.5 mm on PETER). Before a module's first reading: ``fallback[i]``
-        (array_like (M,) [m], e.g. the latest raw readings), or NaN."""
+        of the distance: 1.5 mm on PETER).
+
+        Parameters
+        ----------
+        fallback : array_like (M,) [m], optional
+            Used before a module's first reading (e.g. the latest raw readings); default NaN.
+        """
         out = np.array([f.x for f in self.filters], dtype=float) + self.geo.tof_offset
         if fallback is not None:
             out = np.where(np.isfinite(out), out, np.asarray(fallback, dtype=float))
@@ -204,10 +244,16 @@ class Observer:
         pose taken yet): the robot must rest, straight, until it closes."""
         return self.tare_s > 0 and self.R_tare is None
 
-    def adopt_tare(self, other: "Observer") -> None:
+    def adopt_tare(self, other: Observer) -> None:
         """Take over another observer's IMU calibration (the same IMUs under an edited
         description): its window, its sums so far, its calibration pose once taken. A new
-        observer must not calibrate again on a robot that may be bent by now."""
+        observer must not calibrate again on a robot that may be bent by now.
+
+        Parameters
+        ----------
+        other : Observer
+            The old observer (the same number of modules).
+        """
         if other.geo.n_modules != self.geo.n_modules:
             raise ValueError(f"adopt_tare: {other.geo.n_modules} modules, this observer has {self.geo.n_modules}")
         self.tare_s = other.tare_s
@@ -227,8 +273,9 @@ class Observer:
     def estimate(self) -> Estimate:
         """The current estimate (no new readings)."""
         h = np.array([f.x for f in self.filters])
-        rows = kin.sensor_inputs_1(h, self.roll, self.pitch) if self._chain is not None else None
-        pose = self._chain.pose(rows) if rows is not None else self.model_1(h, self.roll, self.pitch)
+        chain = self._chain
+        rows = kin.sensor_inputs_1(h, self.roll, self.pitch) if chain is not None else None
+        pose = chain.pose(rows) if chain is not None and rows is not None else self.model_1(h, self.roll, self.pitch)
         valid = bool(np.all(np.isfinite(h)) and np.all(np.isfinite(self.roll)) and np.all(np.isfinite(self.pitch))
                      and not self.tof_implausible.any())
         return Estimate(self.t, pose, h, self.roll.copy(), self.pitch.copy(), valid, self.tof_implausible.copy())
@@ -323,17 +370,41 @@ class RigidObserver(Observer):
     def make_filter(self):
         return KalmanFilter()
 
-    def model(self, h, roll, pitch):
+    def model(self, h, roll, pitch) -> kin.Pose:
+        """The rigid model, vectorised (:func:`kinematics.rigid_from_sensors`).
+
+        Parameters
+        ----------
+        h : ndarray (..., M) [m]
+        roll, pitch : ndarray (..., M) [rad]
+        """
         return kin.rigid_from_sensors(self.geo, h, roll, pitch)
 
-    def model_1(self, h, roll, pitch):
+    def model_1(self, h, roll, pitch) -> kin.Pose:
+        """The rigid model for one sample (:func:`kinematics.rigid_from_sensors_1`).
+
+        Parameters
+        ----------
+        h : array_like (M,) [m]
+        roll, pitch : array_like (M,) [rad]
+        """
         return kin.rigid_from_sensors_1(self.geo, h, roll, pitch)
 
     local_1 = staticmethod(kin.rigid_local_1)
 
 
 class CurvatureObserver(Observer):
-    """Gated reading-proportional Kalman filter + constant-curvature module model (default)."""
+    """Gated reading-proportional Kalman filter + constant-curvature module model (default).
+
+    Parameters
+    ----------
+    robot : Robot
+    tare_s : float [s]
+        IMU calibration window at the start (see :class:`Observer`; 0: none).
+    **filter_args
+        Keyword arguments of :class:`~softtwin.filters.GatedKalmanFilter` (default ``sigma_rel``:
+        the robot's ``sensors.tof_sigma_rel``).
+    """
 
     name = "cc"
     description = "gated Kalman filter (sigma 2.95 % of the reading) + constant-curvature modules"
@@ -347,10 +418,24 @@ class CurvatureObserver(Observer):
     def make_filter(self):
         return GatedKalmanFilter(**self.filter_args)
 
-    def model(self, h, roll, pitch):
+    def model(self, h, roll, pitch) -> kin.Pose:
+        """The constant-curvature model, vectorised (:func:`kinematics.cc_from_sensors`).
+
+        Parameters
+        ----------
+        h : ndarray (..., M) [m]
+        roll, pitch : ndarray (..., M) [rad]
+        """
         return kin.cc_from_sensors(self.geo, h, roll, pitch)
 
-    def model_1(self, h, roll, pitch):
+    def model_1(self, h, roll, pitch) -> kin.Pose:
+        """The constant-curvature model for one sample (:func:`kinematics.cc_from_sensors_1`).
+
+        Parameters
+        ----------
+        h : array_like (M,) [m]
+        roll, pitch : array_like (M,) [rad]
+        """
         return kin.cc_from_sensors_1(self.geo, h, roll, pitch)
 
     local_1 = staticmethod(kin.cc_local_1)
@@ -361,7 +446,16 @@ DEFAULT_OBSERVER = "cc"
 
 
 def make_observer(name: str, robot: Robot, tare_s: float = 0.0) -> Observer:
-    """An observer by name (``cc``, ``rigid``); ValueError naming the choices otherwise."""
+    """An observer by name; ValueError naming the choices otherwise.
+
+    Parameters
+    ----------
+    name : str
+        A key of :data:`OBSERVERS` (``cc``, ``rigid``).
+    robot : Robot
+    tare_s : float [s]
+        IMU calibration window at the start (see :class:`Observer`; 0: none).
+    """
     try:
         cls = OBSERVERS[name]
     except KeyError:

@@ -85,7 +85,17 @@ _SAME_COMMAND_S = 0.01
 
 @dataclass(frozen=True)
 class LineIssue:
-    """A line that was skipped or flagged, with its 1-based line number."""
+    """A line that was skipped or flagged.
+
+    Attributes
+    ----------
+    line : int
+        1-based line number.
+    text : str
+        The line (clipped to 80 characters; empty when the issue spans lines).
+    reason : str
+        Why it was skipped or flagged.
+    """
 
     line: int
     text: str
@@ -148,8 +158,11 @@ def require_peter_data_dir() -> Path:
 def step_response_files(data_dir: Path | None = None) -> list[Path]:
     """The TOF step-response files, sorted by name.
 
-    ``data_dir`` defaults to :func:`require_peter_data_dir` (which raises when no data folder is
-    found); a folder without ``tof-step-responses/`` gives an empty list.
+    Parameters
+    ----------
+    data_dir : Path, optional
+        The data folder (default :func:`require_peter_data_dir`, which raises when none is
+        found); one without ``tof-step-responses/`` gives an empty list.
     """
     d = require_peter_data_dir() if data_dir is None else Path(data_dir)
     if not (d / "tof-step-responses").is_dir():
@@ -294,11 +307,11 @@ def load_step_response(path: str | os.PathLike, vent_ratio: float = VENT_RATIO) 
         if len(parts) != 5:
             issues.append(LineIssue(n, _clip_text(raw), f"expected 5 ';'-separated fields, got {len(parts)}"))
             continue
-        nums = [_parse_float(p) for p in parts[:4]]
-        if any(v is None for v in nums):
+        nums = [v for v in (_parse_float(p) for p in parts[:4]) if v is not None]
+        if len(nums) != 4:
             issues.append(LineIssue(n, _clip_text(raw), "non-numeric time or cumulative field"))
             continue
-        t, si, sv, cum_ms = nums  # type: ignore[misc]
+        t, since_in, since_v, cum_ms = nums
         if parts[4] == RESET_BANNER:
             resets.append(t)
             continue
@@ -313,7 +326,7 @@ def load_step_response(path: str | os.PathLike, vent_ratio: float = VENT_RATIO) 
             issues.append(LineIssue(n, _clip_text(raw), f"time goes backwards ({t} < {last_t})"))
             continue
         last_t = t
-        rows.append((n, t, si, sv, cum_ms, z))
+        rows.append((n, t, since_in, since_v, cum_ms, z))
 
     if rows:
         a = np.array(rows, dtype=float)
@@ -396,7 +409,15 @@ def load_step_response(path: str | os.PathLike, vent_ratio: float = VENT_RATIO) 
 
 
 def load_step_responses(data_dir: Path | None = None, vent_ratio: float = VENT_RATIO) -> list[StepResponseLog]:
-    """Every step-response file of the data folder, parsed (see :func:`step_response_files`)."""
+    """Every step-response file of the data folder, parsed.
+
+    Parameters
+    ----------
+    data_dir : Path, optional
+        The data folder (see :func:`step_response_files`).
+    vent_ratio : float
+        Vent time per inflate time (see :func:`load_step_response`).
+    """
     return [load_step_response(p, vent_ratio) for p in step_response_files(data_dir)]
 
 
@@ -411,6 +432,8 @@ class TofStream:
 
     Attributes
     ----------
+    path : Path
+        The file.
     line : ndarray (k,) int
     tof_m : ndarray (k,) [m]
         raw readings.
@@ -428,7 +451,13 @@ class TofStream:
 
 
 def load_tof_stream(path: str | os.PathLike) -> TofStream:
-    """Parse a ``tof-stream`` file (one value per line, optionally ``;value;value``)."""
+    """Parse a ``tof-stream`` file (one value per line, optionally ``;value;value``).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The file (values in mm).
+    """
     path = Path(path)
     issues: list[LineIssue] = []
     out: list[tuple[int, float, float, float]] = []
@@ -459,7 +488,17 @@ def load_tof_stream(path: str | os.PathLike) -> TofStream:
 
 @dataclass(frozen=True)
 class StreamInput:
-    """One entry of a stream's inputs list: pulses in ms, or a free-text note."""
+    """One entry of a stream's inputs list: pulses in ms, or a free-text note.
+
+    Attributes
+    ----------
+    line : int
+        1-based line number.
+    text : str
+        The entry as written.
+    pulses_ms : tuple of int [ms]
+        The pulses (``500+500`` -> ``(500, 500)``); empty for a note.
+    """
 
     line: int
     text: str
@@ -471,7 +510,13 @@ class StreamInput:
 
 
 def load_stream_inputs(path: str | os.PathLike) -> list[StreamInput]:
-    """Parse a ``*-inputs.txt`` list (``1000``, ``500+500``, or notes such as ``Empuje manual``)."""
+    """Parse a ``*-inputs.txt`` list (``1000``, ``500+500``, or notes such as ``Empuje manual``).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The file.
+    """
     res = []
     for n, raw in enumerate(_read_lines(Path(path)), start=1):
         s = raw.strip().lstrip("\ufeff")
@@ -496,14 +541,19 @@ class CameraHeights:
 
     Attributes
     ----------
+    path : Path
+        The file.
     t_s : ndarray (k,) [s]
         frame times, ``i / fps``.
     heights : ndarray (k, m)
         one column per series (1 for the raw files; the repetitions for the table), in
         ``unit`` (``"px"`` for the raw files, ``"m"`` for the table); NaN where tracking was
         lost (``-1``).
+    unit : str
+        ``"px"`` or ``"m"``: the unit of ``heights``.
     inflation_s : ndarray (k,) [s]
         the table's inflation-time column, NaN where empty (holding) or absent.
+    issues : tuple of LineIssue
     """
 
     path: Path
@@ -519,7 +569,15 @@ class CameraHeights:
 
 
 def load_camera_heights(path: str | os.PathLike, fps: float = 30.0) -> CameraHeights:
-    """Parse a camera-heights file: one pixel value per line, or the ``;`` table in mm."""
+    """Parse a camera-heights file: one pixel value per line, or the ``;`` table in mm.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The file.
+    fps : float [Hz]
+        Frame rate of the camera.
+    """
     path = Path(path)
     issues: list[LineIssue] = []
     rows: list[list[float]] = []
@@ -540,10 +598,11 @@ def load_camera_heights(path: str | os.PathLike, fps: float = 30.0) -> CameraHei
             issues.append(LineIssue(n, _clip_text(raw), f"{len(parts) - width} stray cell(s) beyond column {width} ignored"))
             parts = parts[:width]
         vals = [(_parse_float(p) if p else np.nan) for p in parts]
-        if any(v is None for v in vals):
+        nums = [v for v in vals if v is not None]
+        if len(nums) != len(vals):
             issues.append(LineIssue(n, _clip_text(raw), "non-numeric cell"))
             continue
-        rows.append([float(v) for v in vals])  # type: ignore[arg-type]
+        rows.append(nums)
     if not rows:
         return CameraHeights(path, np.zeros(0), np.zeros((0, 1)), "px", np.zeros(0), tuple(issues))
     width = max(len(r) for r in rows)

@@ -240,13 +240,16 @@ def encode(verb: str, seq: int, *fields: object) -> bytes:
 class FrameError(ValueError):
     """A line that must be dropped (framing) or a frame that makes no sense (semantics).
 
-    Attributes
+    The parameters are kept as attributes of the same names.
+
+    Parameters
     ----------
     reason : str
         A framing reason (:data:`FRAMING_REASONS`) or, from :func:`decode_firmware`,
         :data:`UNKNOWN`, :data:`SYNTAX` or :data:`RANGE`.
-    line : bytes
-        The offending line (possibly truncated to 200 bytes in the message, never in here).
+    line : bytes or None
+        The offending line (possibly truncated to 200 bytes in the message, never in the
+        attribute; None: ``b""``).
     detail : str
         What is wrong and where.
     """
@@ -550,35 +553,65 @@ class _NoFields(_Typed):
 
 @dataclass(frozen=True, slots=True)
 class HelloFrame(_NoFields):
-    """``HELLO seq``: handshake; resets the firmware's sequence window. Answer: ``VER``."""
+    """``HELLO seq``: handshake; resets the firmware's sequence window. Answer: ``VER``.
+
+    Attributes
+    ----------
+    seq : int
+        sequence number of the frame, 0..65535.
+    """
 
     VERB: ClassVar[str] = "HELLO"
 
 
 @dataclass(frozen=True, slots=True)
 class HbFrame(_NoFields):
-    """``HB seq``: heartbeat, feeds the watchdog. Never answered."""
+    """``HB seq``: heartbeat, feeds the watchdog. Never answered.
+
+    Attributes
+    ----------
+    seq : int
+        sequence number of the frame, 0..65535.
+    """
 
     VERB: ClassVar[str] = "HB"
 
 
 @dataclass(frozen=True, slots=True)
 class CloseFrame(_NoFields):
-    """``CLOSE seq``: close every valve now (hold the air)."""
+    """``CLOSE seq``: close every valve now (hold the air).
+
+    Attributes
+    ----------
+    seq : int
+        sequence number of the frame, 0..65535.
+    """
 
     VERB: ClassVar[str] = "CLOSE"
 
 
 @dataclass(frozen=True, slots=True)
 class EstopFrame(_NoFields):
-    """``ESTOP seq``: vent everything for pulse_max_ms and latch fault ESTOP."""
+    """``ESTOP seq``: vent everything for pulse_max_ms and latch fault ESTOP.
+
+    Attributes
+    ----------
+    seq : int
+        sequence number of the frame, 0..65535.
+    """
 
     VERB: ClassVar[str] = "ESTOP"
 
 
 @dataclass(frozen=True, slots=True)
 class ResetFrame(_NoFields):
-    """``RESET seq``: clear latched faults whose cause is gone."""
+    """``RESET seq``: clear latched faults whose cause is gone.
+
+    Attributes
+    ----------
+    seq : int
+        sequence number of the frame, 0..65535.
+    """
 
     VERB: ClassVar[str] = "RESET"
 
@@ -628,21 +661,53 @@ class _Pulse(_Typed):
 
 @dataclass(frozen=True, slots=True)
 class InfFrame(_Pulse):
-    """``INF seq module actuator ms``: open the inflate valve for ``ms`` [ms]."""
+    """``INF seq module actuator ms``: open the inflate valve for ``ms`` [ms].
+
+    Attributes
+    ----------
+    seq : int
+        sequence number of the frame, 0..65535.
+    module : int
+        1-based module index.
+    actuator : int
+        0-based actuator index within the module.
+    ms : int [ms]
+        pulse length, 1..pulse_max_ms.
+    """
 
     VERB: ClassVar[str] = "INF"
 
 
 @dataclass(frozen=True, slots=True)
 class VntFrame(_Pulse):
-    """``VNT seq module actuator ms``: open the vent valve for ``ms`` [ms]."""
+    """``VNT seq module actuator ms``: open the vent valve for ``ms`` [ms].
+
+    Attributes
+    ----------
+    seq : int
+        sequence number of the frame, 0..65535.
+    module : int
+        1-based module index.
+    actuator : int
+        0-based actuator index within the module.
+    ms : int [ms]
+        pulse length, 1..pulse_max_ms.
+    """
 
     VERB: ClassVar[str] = "VNT"
 
 
 @dataclass(frozen=True, slots=True)
 class RateFrame(_Typed):
-    """``RATE seq hz``: telemetry rate of STA and IMU frames [Hz], 1..100."""
+    """``RATE seq hz``: telemetry rate of STA and IMU frames.
+
+    Attributes
+    ----------
+    seq : int
+        sequence number of the frame, 0..65535.
+    hz : int [Hz]
+        the rate, 1..100.
+    """
 
     VERB: ClassVar[str] = "RATE"
     seq: int
@@ -664,7 +729,17 @@ class RateFrame(_Typed):
 
 @dataclass(frozen=True, slots=True)
 class BootFrame(_Typed):
-    """``BOOT seq fw_version reset_cause``: sent once after a reset."""
+    """``BOOT seq fw_version reset_cause``: sent once after a reset.
+
+    Attributes
+    ----------
+    seq : int
+        sequence number of the frame, 0..65535.
+    fw_version : str
+        firmware version.
+    reset_cause : str
+        one of :data:`RESET_CAUSES`.
+    """
 
     VERB: ClassVar[str] = "BOOT"
     seq: int
@@ -685,7 +760,28 @@ class BootFrame(_Typed):
 
 @dataclass(frozen=True, slots=True)
 class VerFrame(_Typed):
-    """``VER seq ref proto fw_version modules actuators pulse_max_ms fill_max_ms watchdog_ms``."""
+    """``VER seq ref proto fw_version modules actuators pulse_max_ms fill_max_ms watchdog_ms``.
+
+    The answer to ``HELLO``: the protocol and the limits the firmware enforces
+    (:attr:`limits`).
+
+    Attributes
+    ----------
+    seq : int
+        sequence number of the frame, 0..65535.
+    ref : int
+        seq of the ``HELLO`` answered.
+    proto : int
+        protocol version (:data:`PROTOCOL_VERSION`).
+    fw_version : str
+        firmware version.
+    modules : int
+        number of modules.
+    actuators : tuple of int, (modules,)
+        actuator count of each module.
+    pulse_max_ms, fill_max_ms, watchdog_ms : int [ms]
+        longest pulse, cumulative inflation limit per actuator, watchdog period.
+    """
 
     VERB: ClassVar[str] = "VER"
     seq: int
@@ -741,7 +837,15 @@ class VerFrame(_Typed):
 
 @dataclass(frozen=True, slots=True)
 class AckFrame(_Typed):
-    """``ACK seq ref``: host command ``ref`` accepted."""
+    """``ACK seq ref``: host command ``ref`` accepted.
+
+    Attributes
+    ----------
+    seq : int
+        sequence number of the frame, 0..65535.
+    ref : int
+        seq of the host command accepted.
+    """
 
     VERB: ClassVar[str] = "ACK"
     seq: int
@@ -758,7 +862,17 @@ class AckFrame(_Typed):
 
 @dataclass(frozen=True, slots=True)
 class NakFrame(_Typed):
-    """``NAK seq ref reason``: host command ``ref`` refused; ``reason`` in NAK_REASONS."""
+    """``NAK seq ref reason``: host command ``ref`` refused.
+
+    Attributes
+    ----------
+    seq : int
+        sequence number of the frame, 0..65535.
+    ref : int
+        seq of the host command refused.
+    reason : str
+        one of :data:`NAK_REASONS`.
+    """
 
     VERB: ClassVar[str] = "NAK"
     seq: int
@@ -780,7 +894,21 @@ class NakFrame(_Typed):
 
 @dataclass(frozen=True, slots=True)
 class TofFrame(_Typed):
-    """``TOF seq t_ms module mm status``: one TOF reading sampled at firmware time t_ms."""
+    """``TOF seq t_ms module mm status``: one TOF reading sampled at firmware time t_ms.
+
+    Attributes
+    ----------
+    seq : int
+        sequence number of the frame, 0..65535.
+    t_ms : int [ms]
+        sample time on the firmware clock (wraps at 2**32).
+    module : int
+        1-based module index.
+    mm : int [mm]
+        the distance read.
+    status : int
+        :class:`TofStatus` (0: OK).
+    """
 
     VERB: ClassVar[str] = "TOF"
     seq: int
@@ -819,6 +947,21 @@ class ImuFrame(_Typed):
     """``IMU seq t_ms module roll_cdeg pitch_cdeg calib status``.
 
     Roll and pitch as in docs/design.md: n = Rx(roll) Ry(pitch) e_z, in centidegrees.
+
+    Attributes
+    ----------
+    seq : int
+        sequence number of the frame, 0..65535.
+    t_ms : int [ms]
+        sample time on the firmware clock (wraps at 2**32).
+    module : int
+        1-based module index.
+    roll_cdeg, pitch_cdeg : int [0.01 deg]
+        the angles, -18000..18000.
+    calib : int
+        BNO055 calibration level, 0..3.
+    status : int
+        :class:`ImuStatus` (0: OK).
     """
 
     VERB: ClassVar[str] = "IMU"
@@ -853,7 +996,23 @@ class ImuFrame(_Typed):
     @classmethod
     def from_si(cls, seq: int, t_s: float, module: int, roll_rad: float, pitch_rad: float,
                 calib: int = 3, status: int = 0) -> "ImuFrame":
-        """Build from SI values (for emulators): t_s [s], roll_rad and pitch_rad [rad]."""
+        """Build from SI values (for emulators), rounded to the wire's units.
+
+        Parameters
+        ----------
+        seq : int
+            sequence number of the frame.
+        t_s : float [s]
+            sample time on the firmware clock (wrapped to 2**32 ms).
+        module : int
+            1-based module index.
+        roll_rad, pitch_rad : float [rad]
+            the angles.
+        calib : int
+            calibration level, 0..3.
+        status : int
+            :class:`ImuStatus` (0: OK).
+        """
         return cls(seq, int(round(t_s * 1000.0)) % T_MS_MOD, module,
                    int(round(math.degrees(roll_rad) * 100.0)),
                    int(round(math.degrees(pitch_rad) * 100.0)), calib, status)
@@ -874,8 +1033,20 @@ class ImuFrame(_Typed):
 class StaFrame(_Typed):
     """``STA seq t_ms faults valves fills rx_bad``: status at the telemetry rate.
 
-    ``faults`` is the bit mask (written in hex on the wire), ``valves`` one of ``-IV`` per
-    actuator, ``fills`` the cumulative inflation per actuator [ms].
+    Attributes
+    ----------
+    seq : int
+        sequence number of the frame, 0..65535.
+    t_ms : int [ms]
+        sample time on the firmware clock (wraps at 2**32).
+    faults : int
+        :class:`Fault` bit mask (hex on the wire).
+    valves : str, (n_actuators,)
+        one of ``-IV`` (closed, inflating, venting) per actuator.
+    fills : tuple of int, (n_actuators,) [ms]
+        cumulative inflation per actuator.
+    rx_bad : int
+        host lines dropped (framing) since boot.
     """
 
     VERB: ClassVar[str] = "STA"
@@ -924,9 +1095,9 @@ class StaFrame(_Typed):
 Command = Union[HelloFrame, HbFrame, InfFrame, VntFrame, CloseFrame, EstopFrame, ResetFrame,
                 RateFrame]
 FirmwareFrame = Union[BootFrame, VerFrame, AckFrame, NakFrame, TofFrame, ImuFrame, StaFrame]
-HOST_FRAME_TYPES: dict[str, type] = {c.VERB: c for c in (
+HOST_FRAME_TYPES: dict[str, type[_Typed]] = {c.VERB: c for c in (
     HelloFrame, HbFrame, InfFrame, VntFrame, CloseFrame, EstopFrame, ResetFrame, RateFrame)}
-FIRMWARE_FRAME_TYPES: dict[str, type] = {c.VERB: c for c in (
+FIRMWARE_FRAME_TYPES: dict[str, type[_Typed]] = {c.VERB: c for c in (
     BootFrame, VerFrame, AckFrame, NakFrame, TofFrame, ImuFrame, StaFrame)}
 
 
@@ -970,11 +1141,29 @@ class RobotLimits:
         return sum(self.actuators)
 
     def index(self, module: int, actuator: int) -> int:
-        """Flat index (0-based, all modules in order) of ``module`` (1-based) ``actuator``."""
+        """Flat index (0-based, all modules in order) of an actuator.
+
+        Parameters
+        ----------
+        module : int
+            1-based module index.
+        actuator : int
+            0-based actuator index within the module.
+        """
         return sum(self.actuators[:module - 1]) + actuator
 
     def check_pulse(self, module: int, actuator: int, ms: int) -> str | None:
-        """None when the pulse is in range, else a sentence saying what is out of range."""
+        """None when the pulse is in range, else a sentence saying what is out of range.
+
+        Parameters
+        ----------
+        module : int
+            1-based module index.
+        actuator : int
+            0-based actuator index within the module.
+        ms : int [ms]
+            pulse length.
+        """
         if not 1 <= module <= self.modules:
             return f"module {module} outside 1..{self.modules}"
         n = self.actuators[module - 1]
@@ -1041,6 +1230,11 @@ def decode_command(frame: Frame, limits: RobotLimits | None = None) -> Command |
 def decode_firmware(frame: Frame) -> FirmwareFrame:
     """Turn a firmware -> host frame into its typed frame.
 
+    Parameters
+    ----------
+    frame : Frame
+        a frame that passed the framing checks (:func:`parse_line`).
+
     Raises
     ------
     FrameError
@@ -1055,6 +1249,11 @@ def decode_firmware(frame: Frame) -> FirmwareFrame:
 
 def decode_frame(frame: Frame) -> Command | FirmwareFrame:
     """Typed frame of either direction, checked for form (host ranges need limits).
+
+    Parameters
+    ----------
+    frame : Frame
+        a frame that passed the framing checks (:func:`parse_line`).
 
     Raises
     ------
@@ -1074,12 +1273,24 @@ DUPLICATE = "DUPLICATE"
 
 
 def seq_next(seq: int) -> int:
-    """The seq after ``seq`` (wraps after 65535)."""
+    """The seq after ``seq`` (wraps after 65535).
+
+    Parameters
+    ----------
+    seq : int
+        a sequence number, 0..65535.
+    """
     return (seq + 1) % SEQ_MOD
 
 
 def seq_delta(seq: int, last: int) -> int:
-    """``(seq - last) mod 65536``."""
+    """``(seq - last) mod 65536``.
+
+    Parameters
+    ----------
+    seq, last : int
+        sequence numbers, 0..65535.
+    """
     return (seq - last) % SEQ_MOD
 
 
@@ -1105,7 +1316,13 @@ class SeqWindow:
         self.last = last
 
     def classify(self, seq: int) -> str:
-        """NEW, DUPLICATE or STALE (does not change the window)."""
+        """NEW, DUPLICATE or STALE (does not change the window).
+
+        Parameters
+        ----------
+        seq : int
+            the host frame's sequence number.
+        """
         if self.last is None:
             return STALE
         d = (seq - self.last) % SEQ_MOD
@@ -1114,11 +1331,23 @@ class SeqWindow:
         return NEW if d <= SEQ_WINDOW else STALE
 
     def accept(self, seq: int) -> None:
-        """Record ``seq`` as the last executed command."""
+        """Record ``seq`` as the last executed command.
+
+        Parameters
+        ----------
+        seq : int
+            the executed command's sequence number.
+        """
         self.last = seq % SEQ_MOD
 
     def reset(self, seq: int) -> None:
-        """``HELLO seq``: restart the window at ``seq``."""
+        """``HELLO seq``: restart the window at ``seq``.
+
+        Parameters
+        ----------
+        seq : int
+            the ``HELLO``'s sequence number.
+        """
         self.last = seq % SEQ_MOD
 
 
@@ -1142,7 +1371,13 @@ class SeqGapCounter:
         self.last = None
 
     def observe(self, seq: int) -> int:
-        """Record ``seq``; return how many frames were lost just before it."""
+        """Record ``seq``; return how many frames were lost just before it.
+
+        Parameters
+        ----------
+        seq : int
+            the received frame's sequence number.
+        """
         gap = 0
         if self.last is not None:
             d = (seq - self.last) % SEQ_MOD
@@ -1197,7 +1432,7 @@ class CommandGate:
     Parameters
     ----------
     limits : RobotLimits
-    fill_ms : callable (module, actuator) -> int, optional
+    fill_ms : callable (module, actuator) -> float, optional
         Current cumulative inflation of an actuator [ms] (default: always 0).
     estop_input : callable () -> bool, optional
         Whether the emergency-stop input is pressed now (default: never).
@@ -1211,7 +1446,7 @@ class CommandGate:
     """
 
     def __init__(self, limits: RobotLimits | None = None,
-                 fill_ms: Callable[[int, int], int] | None = None,
+                 fill_ms: Callable[[int, int], float] | None = None,
                  estop_input: Callable[[], bool] | None = None) -> None:
         self.limits = limits or RobotLimits()
         self.window = SeqWindow()
@@ -1226,7 +1461,13 @@ class CommandGate:
         self.latched |= Fault.ESTOP
 
     def handle_line(self, line: bytes) -> Answer:
-        """Frame-check ``line`` then :meth:`handle`; framing errors give ``DROP``."""
+        """Frame-check ``line`` then :meth:`handle`; framing errors give ``DROP``.
+
+        Parameters
+        ----------
+        line : bytes
+            one received line, with its LF.
+        """
         try:
             frame = parse_line(line)
         except FrameError as e:
@@ -1235,7 +1476,13 @@ class CommandGate:
         return self.handle(frame)
 
     def handle(self, frame: Frame) -> Answer:
-        """Decide the answer to a valid frame."""
+        """Decide the answer to a valid frame.
+
+        Parameters
+        ----------
+        frame : Frame
+            a frame that passed the framing checks.
+        """
         if frame.verb == "HB":
             return Answer("NONE", frame.seq)
         if frame.verb == "HELLO":

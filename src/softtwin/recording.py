@@ -144,7 +144,15 @@ TOPICS: dict[str, str] = {
 # --- helpers -----------------------------------------------------------------------------------
 
 def recording_path(directory: str | Path, prefix: str = "softtwin") -> Path:
-    """A new file name in ``directory``: ``softtwin-YYYYmmdd-HHMMSS[-N].mcap``."""
+    """A new file name in ``directory``: ``softtwin-YYYYmmdd-HHMMSS[-N].mcap``.
+
+    Parameters
+    ----------
+    directory : str or Path
+        Folder of the recordings.
+    prefix : str
+        Start of the file name.
+    """
     directory = Path(directory)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     path = directory / f"{prefix}-{stamp}.mcap"
@@ -253,7 +261,13 @@ class Recorder:
         return self._wall0_ns + (time.monotonic_ns() - self._mono0_ns)
 
     def mono_to_ns(self, t_mono_s: float) -> int:
-        """Log time [ns] of a ``time.monotonic()`` instant [s]."""
+        """Log time [ns] of a ``time.monotonic()`` instant.
+
+        Parameters
+        ----------
+        t_mono_s : float [s]
+            The instant, on ``time.monotonic()``'s clock.
+        """
         return self._wall0_ns + int(round(t_mono_s * 1e9)) - self._mono0_ns
 
     def write(self, topic: str, obj: dict[str, Any], t_ns: int | None = None) -> bool:
@@ -286,7 +300,13 @@ class Recorder:
         self._wake.set()
 
     def close(self, timeout_s: float = 5.0) -> None:
-        """Write what is queued, finish the file (summary, index). Idempotent."""
+        """Write what is queued, finish the file (summary, index). Idempotent.
+
+        Parameters
+        ----------
+        timeout_s : float [s]
+            How long to wait for the writer thread, then for the writer process (killed after).
+        """
         with self._lock:
             if self._closed:
                 return
@@ -334,6 +354,7 @@ class Recorder:
         import struct
 
         pipe = self._proc.stdin
+        assert pipe is not None  # started with stdin=PIPE
         try:
             while True:
                 self._wake.wait(self.batch_period_s)  # a timer, not a wake-up per message

@@ -26,8 +26,13 @@ import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .observers import Observer
+    from .robot import Robot
 
 __all__ = ["register", "run", "main", "replay_file", "ReplayResult"]
 
@@ -49,15 +54,18 @@ class ReplayResult:
     robot : softtwin.robot.Robot
         The (first) robot description.
     observer : str
+        The observer replayed (a name of :data:`softtwin.observers.OBSERVERS`).
     source : str
         ``observer/input`` or ``sensors``.
+    segments : int
+        Observer runs: one per robot description and link epoch.
     """
 
     t: np.ndarray
     tip: np.ndarray
     recorded_tip: np.ndarray | None
     truth_tip: np.ndarray | None
-    robot: object
+    robot: Robot
     observer: str
     source: str
     segments: int = 1
@@ -124,8 +132,17 @@ def _arr(v, M):
     return np.array([np.nan if x is None else x for x in (v or [None] * M)], float)
 
 
-def replay_file(path: str | Path, observer: str | None = None, robot=None) -> ReplayResult:
-    """Re-run ``observer`` (default: the one recorded, else the default) over a recording.
+def replay_file(path: str | Path, observer: str | None = None, robot: Robot | None = None) -> ReplayResult:
+    """Re-run an observer over a recording.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.mcap`` file of a ``softtwin serve`` session.
+    observer : str, optional
+        A name of :data:`softtwin.observers.OBSERVERS` (default: the one recorded, else the default).
+    robot : Robot, optional
+        Use this description instead of the recorded ones (one segment).
 
     Raises
     ------
@@ -153,35 +170,35 @@ def replay_file(path: str | Path, observer: str | None = None, robot=None) -> Re
             bounds.append((t_ns, robot_from_dict(m["robot"], f"{path} /robot")))
     source = "observer/input" if inputs else "sensors"
     tare_s = float(robots[0][1].get("tare_s", 0.0)) if robots else 0.0  # the server's IMU calibration
-    prev = None
+    prev: Observer | None = None
     all_t, all_tip, all_est, n_seg = [], [], [], 0
     for k, (start_ns, rob) in enumerate(bounds):
         end_ns = bounds[k + 1][0] if k + 1 < len(bounds) else math.inf
         M = rob.n_modules
         if inputs:
             seg = [m for t_ns, m in inputs if start_ns <= t_ns < end_ns]
-            t = [m["t_s"] for m in seg]
-            tof = [_arr(m["tof_m"], M) for m in seg]
-            roll = [_arr(m["roll_rad"], M) for m in seg]
-            pitch = [_arr(m["pitch_rad"], M) for m in seg]
-            epoch = [m.get("epoch", 0) for m in seg]
+            t_rows = [m["t_s"] for m in seg]
+            tof_rows = [_arr(m["tof_m"], M) for m in seg]
+            roll_rows = [_arr(m["roll_rad"], M) for m in seg]
+            pitch_rows = [_arr(m["pitch_rad"], M) for m in seg]
+            epoch_rows = [m.get("epoch", 0) for m in seg]
             est = [m.get("estimate", True) is not False for m in seg]
         else:
             sens = [(topic, t_ns, m) for topic, t_ns, m in msgs
                     if topic in ("/sensors/tof", "/sensors/imu") and start_ns <= t_ns < end_ns]
-            t, tof, roll, pitch, epoch = _rows_from_sensors(sens, M)
-            est = [True] * len(t)
-        if not t:
+            t_rows, tof_rows, roll_rows, pitch_rows, epoch_rows = _rows_from_sensors(sens, M)
+            est = [True] * len(t_rows)
+        if not t_rows:
             continue
-        t = np.asarray(t, float)
-        tof, roll, pitch, epoch = (np.asarray(v) for v in (tof, roll, pitch, epoch))
+        t = np.asarray(t_rows, float)
+        tof, roll, pitch, epoch = (np.asarray(v) for v in (tof_rows, roll_rows, pitch_rows, epoch_rows))
         if tof.shape[1] != M:
             raise ValueError(f"{path}: sensor rows have {tof.shape[1]} modules, the robot {M}")
         cuts = np.flatnonzero(np.diff(epoch)) + 1
         for a, b in zip(np.r_[0, cuts], np.r_[cuts, t.size]):
             obs = make_observer(name, rob, tare_s)
             carried = prev is not None and prev.geo.n_modules == M
-            if carried:  # as the server: the calibration survives edits and reconnections
+            if prev is not None and carried:  # as the server: the calibration survives edits and reconnections
                 obs.adopt_tare(prev)
             pose, _ = obs.observe(t[a:b], tof[a:b], roll[a:b], pitch[a:b], keep_tare=carried)
             prev = obs
@@ -211,7 +228,15 @@ def replay_file(path: str | Path, observer: str | None = None, robot=None) -> Re
 
 
 def format_stats(st: dict, robot_length_m: float | None = None) -> str:
-    """The statistics as text."""
+    """The statistics as text.
+
+    Parameters
+    ----------
+    st : dict
+        What :meth:`ReplayResult.stats` returned.
+    robot_length_m : float, optional [m]
+        The robot's length, for the error table's percentages.
+    """
     from .evaluation import format_table
 
     lines = [f"observer {st['observer']} on {st['robot']}: {st['valid_rows']} of {st['rows']} rows "
@@ -231,7 +256,13 @@ def format_stats(st: dict, robot_length_m: float | None = None) -> str:
 
 
 def register(subparsers) -> argparse.ArgumentParser:
-    """Add the ``replay`` subcommand to ``softtwin``'s subparsers."""
+    """Add the ``replay`` subcommand to ``softtwin``'s subparsers.
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+        What ``ArgumentParser.add_subparsers`` returned.
+    """
     from .observers import OBSERVERS
 
     p = subparsers.add_parser("replay", help="re-run an observer on a recorded session (MCAP)",
@@ -247,6 +278,13 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
+    """Entry point of ``softtwin replay``: print the statistics; exit status.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        Parsed by the parser of :func:`register`.
+    """
     from .robot import load_robot
 
     robot = load_robot(args.robot) if args.robot else None
@@ -263,7 +301,13 @@ def run(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m softtwin.replay FILE [--observer NAME] [--json]``."""
+    """``python -m softtwin.replay FILE [--observer NAME] [--json]``; exit status.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments (default ``sys.argv[1:]``).
+    """
     parser = argparse.ArgumentParser(prog="softtwin")
     sub = parser.add_subparsers(dest="command")
     register(sub)

@@ -112,7 +112,21 @@ class Module:
 
 @dataclass(frozen=True)
 class Robot:
-    """A validated robot description (SI units)."""
+    """A validated robot description (SI units).
+
+    Attributes
+    ----------
+    name : str
+        The robot's name.
+    modules : tuple of Module
+        From the base up.
+    tool_offset : float [m]
+        From the last upper platform centre to the tool tip, along its normal.
+    params : mapping of str to mapping of str to float
+        Parameter tables given (``actuator``, ``sensors``, ``twin``); see :meth:`table`.
+    source : str
+        Where it came from (a file path), named in errors.
+    """
 
     name: str
     modules: tuple[Module, ...]
@@ -133,7 +147,13 @@ class Robot:
         return sum(self.actuator_counts)
 
     def table(self, name: str) -> dict[str, float]:
-        """A parameter table (``actuator``, ``sensors``, ``twin``) with defaults filled in."""
+        """A parameter table with defaults filled in.
+
+        Parameters
+        ----------
+        name : str
+            ``"actuator"``, ``"sensors"`` or ``"twin"``.
+        """
         out = parameter_tables()[name]
         out.update(self.params.get(name, {}))
         return out
@@ -156,7 +176,13 @@ class Robot:
         return out
 
     def with_modules(self, modules: list[Module] | tuple[Module, ...]) -> "Robot":
-        """A copy with other modules (validated again)."""
+        """A copy with other modules (validated again).
+
+        Parameters
+        ----------
+        modules : sequence of Module
+            The new modules, from the base up.
+        """
         data = self.to_dict()
         data["modules"] = [m.to_dict() for m in modules]
         return robot_from_dict(data, self.source)
@@ -289,7 +315,15 @@ def robot_from_dict(data: Mapping[str, Any], source: str = "<robot>") -> Robot:
 
 def firmware_mismatch(robot: Robot, info: Any) -> str | None:
     """Why ``robot`` is not the robot whose firmware sent ``info`` (its ``VER``: ``modules``,
-    ``actuators`` per module); None when they match or ``info`` is None."""
+    ``actuators`` per module); None when they match or ``info`` is None.
+
+    Parameters
+    ----------
+    robot : Robot
+        The description in use.
+    info : object with ``modules``, ``actuators``, or None
+        The firmware's parsed ``VER`` reply.
+    """
     if info is None:
         return None
     want, have = tuple(robot.actuator_counts), tuple(info.actuators)
@@ -301,7 +335,17 @@ def firmware_mismatch(robot: Robot, info: Any) -> str | None:
 
 def check_within_envelope(robot: Robot, envelope: Robot, source: str) -> None:
     """RobotError unless every module of ``robot`` keeps within ``envelope``'s length limits
-    (same modules and actuator counts; ``length_min_mm`` not below, ``length_max_mm`` not above)."""
+    (same modules and actuator counts; ``length_min_mm`` not below, ``length_max_mm`` not above).
+
+    Parameters
+    ----------
+    robot : Robot
+        The description checked (e.g. an API geometry edit).
+    envelope : Robot
+        The hard limits (the description the server started with).
+    source : str
+        Named in the error.
+    """
     if robot.actuator_counts != envelope.actuator_counts:
         raise RobotError(f"{source}: modules: the robot's hard limits (from {envelope.source}) are for "
                          f"{envelope.n_modules} modules with {','.join(map(str, envelope.actuator_counts))} "
@@ -319,6 +363,11 @@ def check_within_envelope(robot: Robot, envelope: Robot, source: str) -> None:
 def load_robot(path: str | Path) -> Robot:
     """Load and validate a robot description from a TOML file.
 
+    Parameters
+    ----------
+    path : str or Path
+        The TOML file.
+
     Raises
     ------
     RobotError
@@ -333,7 +382,15 @@ def load_robot(path: str | Path) -> Robot:
 
 
 def parse_robot(text: str, source: str = "<robot>") -> Robot:
-    """Parse TOML text into a :class:`Robot` (see :func:`load_robot`)."""
+    """Parse TOML text into a :class:`Robot` (see :func:`load_robot`).
+
+    Parameters
+    ----------
+    text : str
+        The TOML.
+    source : str
+        Named in every error message.
+    """
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -26,7 +26,13 @@ INSTALL_HINT = ("install the ROS 2 extra: pip install -e '.[ros2]' && python -m 
 
 
 def register(subparsers) -> argparse.ArgumentParser:
-    """Add the ``ros2`` subcommand to ``softtwin``'s subparsers."""
+    """Add the ``ros2`` subcommand to ``softtwin``'s subparsers.
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+        What ``ArgumentParser.add_subparsers`` returned.
+    """
     from .observers import DEFAULT_OBSERVER, OBSERVERS
 
     p = subparsers.add_parser(
@@ -88,8 +94,14 @@ def _make_source(args):
                        tolerance_m=tol, move_timeout_s=args.move_timeout_s, sim_seed=args.sim_seed)
 
 
-def run(args) -> int:
-    """Entry point of ``softtwin ros2`` (``args`` from :func:`register`)."""
+def run(args: argparse.Namespace) -> int:
+    """Entry point of ``softtwin ros2``.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        Parsed by the parser of :func:`register`.
+    """
     logging.basicConfig(level=getattr(logging, args.log_level),
                         format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", stream=sys.stderr)
     try:
@@ -132,7 +144,13 @@ def run(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m softtwin.ros2_cli [options]`` (the options of ``softtwin ros2``)."""
+    """``python -m softtwin.ros2_cli [options]`` (the options of ``softtwin ros2``).
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments (default ``sys.argv[1:]``).
+    """
     parser = argparse.ArgumentParser(prog="softtwin")
     sub = parser.add_subparsers(dest="command")
     register(sub)

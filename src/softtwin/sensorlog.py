@@ -23,7 +23,19 @@ _SUSPECT = re.compile(r"[^0-9eE+\-., \t\r]")
 
 
 class LogError(ValueError):
-    """A bad sensor log; ``line`` is 1-based (1 = the header), ``column`` a name or None."""
+    """A bad sensor log.
+
+    Parameters
+    ----------
+    source : str
+        The file (or ``"<sensors>"``).
+    line : int
+        1-based line number (1 = the header).
+    column : str or None
+        The column's name, None when the error is not about one.
+    reason : str
+        What is wrong.
+    """
 
     def __init__(self, source: str, line: int, column: str | None, reason: str):
         self.source, self.line, self.column, self.reason = source, line, column, reason
@@ -54,12 +66,22 @@ class SensorLog:
 
 
 def sensor_header(n_modules: int) -> list[str]:
-    """The input header for ``n_modules`` modules."""
+    """The input header: ``t_s``, then ``mI_tof_mm``, ``mI_roll_deg``, ``mI_pitch_deg`` per module.
+
+    Parameters
+    ----------
+    n_modules : int
+    """
     return ["t_s"] + [f"m{i}_{k}" for i in range(1, n_modules + 1) for k in _KINDS]
 
 
 def pose_header(n_modules: int) -> list[str]:
-    """The output header for ``n_modules`` modules."""
+    """The output header: ``t_s``, ``mI_x_mm`` ... per module, then ``tip_x_mm`` ... ``tip_z_mm``.
+
+    Parameters
+    ----------
+    n_modules : int
+    """
     cols = ["t_s"]
     for i in range(1, n_modules + 1):
         cols += [f"m{i}_x_mm", f"m{i}_y_mm", f"m{i}_z_mm"]
@@ -144,6 +166,8 @@ def parse_sensor_csv(text: str, source: str = "<sensors>", n_modules: int | None
     ----------
     text : str
         The whole CSV.
+    source : str
+        Named in errors (the file).
     n_modules : int, optional
         Refuse a log whose module count differs.
 
@@ -191,7 +215,15 @@ def parse_sensor_csv(text: str, source: str = "<sensors>", n_modules: int | None
 
 
 def read_sensor_csv(path, n_modules: int | None = None) -> SensorLog:
-    """Read a sensor log file (see :func:`parse_sensor_csv`)."""
+    """Read a sensor log file (see :func:`parse_sensor_csv`).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The CSV file (UTF-8).
+    n_modules : int, optional
+        Refuse a log whose module count differs.
+    """
     try:
         with open(path, encoding="utf-8") as f:
             text = f.read()
@@ -203,7 +235,14 @@ def read_sensor_csv(path, n_modules: int | None = None) -> SensorLog:
 
 
 def format_sensor_csv(t, tof, roll, pitch) -> str:
-    """Write a sensor log (SI arrays, NaN = empty cell) as CSV text."""
+    """Write a sensor log as CSV text (mm, deg; NaN = empty cell).
+
+    Parameters
+    ----------
+    t : array_like (T,) [s]
+    tof : array_like (T, M) [m]
+    roll, pitch : array_like (T, M) [rad]
+    """
     t = np.asarray(t, dtype=float)
     M = np.asarray(tof).shape[1]
     cols = [t]

@@ -25,6 +25,10 @@ import secrets
 import signal
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .legacy import LegacyLink
 
 __all__ = ["register", "run", "main", "build_parser"]
 
@@ -32,7 +36,13 @@ log = logging.getLogger("softtwin.server")
 
 
 def register(subparsers) -> argparse.ArgumentParser:
-    """Add the ``serve`` subcommand to ``softtwin``'s subparsers."""
+    """Add the ``serve`` subcommand to ``softtwin``'s subparsers.
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+        What ``ArgumentParser.add_subparsers`` returned.
+    """
     from .observers import DEFAULT_OBSERVER, OBSERVERS
 
     p = subparsers.add_parser(
@@ -105,6 +115,13 @@ class OneLineFormatter(logging.Formatter):
     newline would forge a line) are escaped; a traceback keeps its lines, indented."""
 
     def formatMessage(self, record: logging.LogRecord) -> str:
+        """The record's message line, control characters escaped.
+
+        Parameters
+        ----------
+        record : logging.LogRecord
+            The record formatted.
+        """
         return super().formatMessage(record).translate(_ESCAPES)
 
 
@@ -196,6 +213,7 @@ async def serve_async(args, ready=None, config_overrides: dict | None = None) ->
                           **(config_overrides or {}))
     ssl_ctx = _ssl_context(args)
     twin = None
+    link_kw: dict[str, Any]
     if args.serial is None:
         from .server.sim import SimTwin, default_sim_baud
 
@@ -216,6 +234,7 @@ async def serve_async(args, ready=None, config_overrides: dict | None = None) ->
         log.info("recording to %s", path)
     service = RobotService(robot, None, config, recorder=recorder,
                            truth=twin.truth if twin is not None else None, envelope=envelope)
+    link: LegacyLink | SerialLink
     if args.legacy:
         from .legacy import LegacyLink
 
@@ -273,7 +292,25 @@ async def serve_async(args, ready=None, config_overrides: dict | None = None) ->
 
 
 class ServerHandle:
-    """What an in-process caller gets once the server listens."""
+    """What an in-process caller gets once the server listens.
+
+    Parameters
+    ----------
+    service : softtwin.server.core.RobotService
+        The robot service (link, observer, closed loop, safety).
+    app : softtwin.server.app.WebApp
+        The HTTP / WebSocket application.
+    twin : softtwin.server.sim.SimTwin or None
+        The digital twin behind a pseudo-terminal (None on a real robot).
+    recorder : softtwin.recording.Recorder or None
+        The MCAP recorder (None with ``--no-record``).
+    url : str
+        The client's URL (with its token).
+    token : str
+        The API token.
+    stop_event : asyncio.Event
+        Set it to stop the server.
+    """
 
     def __init__(self, service, app, twin, recorder, url, token, stop_event) -> None:
         self.service = service
@@ -296,7 +333,13 @@ class ServerHandle:
 
 
 def run(args) -> int:
-    """Entry point of ``softtwin serve`` (``args`` from :func:`register`)."""
+    """Entry point of ``softtwin serve``; exit status.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        Parsed by the parser of :func:`register`.
+    """
     _setup_logging(getattr(args, "log_level", "INFO"))
     try:
         return asyncio.run(serve_async(args))
@@ -305,7 +348,13 @@ def run(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m softtwin.serve [options]`` (the same options as ``softtwin serve``)."""
+    """``python -m softtwin.serve [options]`` (the same options as ``softtwin serve``); exit status.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The options (default ``sys.argv[1:]``).
+    """
     parser = build_parser()
     args = parser.parse_args(["serve", *(argv if argv is not None else sys.argv[1:])])
     try:

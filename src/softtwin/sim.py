@@ -73,14 +73,20 @@ def run_sim(args, stop: threading.Event | None = None, ready=None) -> int:
             pass
     finally:
         twin.stop()
-        for sig, fn in old.items():
-            signal.signal(sig, fn)
+        for sig, prev in old.items():
+            signal.signal(sig, prev)
     print("softtwin sim: stopped, valves closed", file=sys.stderr, flush=True)
     return 0
 
 
 def register(subparsers) -> argparse.ArgumentParser:
-    """Add ``sim`` to the ``softtwin`` subcommands (``set_defaults(func=...)``)."""
+    """Add ``sim`` to the ``softtwin`` subcommands (``set_defaults(func=...)``).
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+        What ``ArgumentParser.add_subparsers`` returned.
+    """
     ap = subparsers.add_parser(
         "sim",
         help="run the digital twin behind a pseudo-terminal (a serial port like the robot's)",
@@ -102,7 +108,13 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m softtwin.sim`` (the same as ``softtwin sim``)."""
+    """``python -m softtwin.sim`` (the same as ``softtwin sim``); exit status.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments after ``sim`` (default ``sys.argv[1:]``).
+    """
     parser = argparse.ArgumentParser(prog="softtwin")
     sub = parser.add_subparsers(dest="command", required=True)
     register(sub)

@@ -52,7 +52,14 @@ class ActuatorModel:
     # --- state -----------------------------------------------------------------------------------
     @property
     def initialised(self) -> bool:
+        """:meth:`reset` has started the model from an observation."""
         return self.plant is not None
+
+    def _live(self) -> Plant:
+        """The plant, started (:meth:`reset`): without it there is no state to read or predict from."""
+        if self.plant is None:
+            raise RuntimeError("ActuatorModel: no state before reset() from an observation")
+        return self.plant
 
     @property
     def t(self) -> float:
@@ -62,27 +69,34 @@ class ActuatorModel:
     @property
     def elongation(self) -> np.ndarray:
         """Held elongation y (N,) [m]."""
-        return self.plant.state.x_m.copy()
+        return self._live().state.x_m.copy()
 
     def lengths(self) -> np.ndarray:
         """Model lengths now, (N,) [m]: L = rest + y - c."""
-        return self.plant.lengths_m.copy()
+        return self._live().lengths_m.copy()
 
     def settled_lengths(self) -> np.ndarray:
         """Lengths once creep has settled with the valves closed, (N,) [m]: rest + (1 - k) y."""
-        return self.rest + (1.0 - self.k) * self.plant.state.x_m
+        return self.rest + (1.0 - self.k) * self._live().state.x_m
 
     def vent_floor(self) -> np.ndarray:
         """Length a long vent approaches now, (N,) [m]: the first-cycle set s = O m / S holds
         y >= s, settled rest + (1 - k) s (it fades with tau_first_cycle)."""
-        return self.rest + (1.0 - self.k) * self.O * self.plant.state.memory_m / self.S
+        return self.rest + (1.0 - self.k) * self.O * self._live().state.memory_m / self.S
 
     def opening_times(self, change_m) -> np.ndarray:
         """Rough valve time (N,) [s] for length changes (N,) [m] from now: the exponential
         approaches inverted, creep ignored; inf where a change cannot be reached (saturation,
-        vent floor). Fill: tau_in ln((S - y0) / (S - y1)); vent: tau_out ln((y0 - s) / (y1 - s))."""
-        y0 = self.plant.state.x_m
-        s = self.O * self.plant.state.memory_m / self.S  # the set a vent approaches
+        vent floor). Fill: tau_in ln((S - y0) / (S - y1)); vent: tau_out ln((y0 - s) / (y1 - s)).
+
+        Parameters
+        ----------
+        change_m : array_like (N,) [m]
+            The wanted length change of each actuator (> 0: a fill, < 0: a vent).
+        """
+        state = self._live().state
+        y0 = state.x_m
+        s = self.O * state.memory_m / self.S  # the set a vent approaches
         y1 = y0 + np.asarray(change_m, float) / (1.0 - 0.5 * self.k)
         with np.errstate(divide="ignore", invalid="ignore"):
             fill = self.tin * np.log((self.S - y0) / (self.S - y1))
@@ -96,6 +110,15 @@ class ActuatorModel:
         Settled: c = k y, so L = rest + (1 - k) y, y = (L - rest) / (1 - k); m = y. Below the
         rest length y = 0 (the difference is left to the loop's mismatch term). Call it when no
         pulse is in flight.
+
+        Parameters
+        ----------
+        t_s : float [s]
+            When the lengths were observed (the model's time from then on).
+        lengths_m : array_like (N,) [m]
+            Observed actuator lengths.
+        mask : array_like (N,) bool, optional
+            The actuators to start (default all); the others keep their state.
         """
         L = np.asarray(lengths_m, float)
         mask = np.ones(self.n, bool) if mask is None else np.asarray(mask, bool)
@@ -104,7 +127,7 @@ class ActuatorModel:
             st = PlantState.rest(self.n)
         else:
             self.advance_to(t_s)
-            st = self.plant.state.copy()
+            st = self._live().state.copy()
         st = PlantState(np.where(mask, y, st.x_m), np.where(mask, self.k * y, st.creep_m),
                         np.where(mask, y, st.memory_m), np.zeros(self.n, bool))
         self.plant = Plant(self.params, t0_s=float(t_s), state=st)
@@ -120,7 +143,13 @@ class ActuatorModel:
         return v
 
     def advance_to(self, t_s: float) -> None:
-        """Run the plant up to ``t_s`` [s] with the commanded pulses (the plant adds the dead time)."""
+        """Run the plant up to ``t_s`` [s] with the commanded pulses (the plant adds the dead time).
+
+        Parameters
+        ----------
+        t_s : float [s]
+            The time to advance to (nothing happens at or before the model's time).
+        """
         pl = self.plant
         if pl is None or not t_s > pl.t_s:
             return
@@ -131,13 +160,31 @@ class ActuatorModel:
 
     def command(self, j: int, valve: int, t_cmd_s: float, duration_s: float) -> None:
         """Record a pulse sent at ``t_cmd_s`` for ``duration_s`` (it replaces a running one, as in
-        the firmware)."""
+        the firmware).
+
+        Parameters
+        ----------
+        j : int
+            The actuator (0-based, flat index).
+        valve : int
+            ``Valve.INFLATE`` (1) or ``Valve.VENT`` (-1).
+        t_cmd_s : float [s]
+            When the command was sent (before the dead time).
+        duration_s : float [s]
+            How long the valve stays open.
+        """
         self.advance_to(t_cmd_s)
         self.pulses[int(j)] = (int(valve), float(t_cmd_s), float(t_cmd_s) + float(duration_s))
         self._busy = max(self._busy, float(t_cmd_s) + float(duration_s) + float(self.dead[j]))
 
     def close_all(self, t_s: float) -> None:
-        """Every valve commanded closed at ``t_s``."""
+        """Every valve commanded closed at ``t_s``.
+
+        Parameters
+        ----------
+        t_s : float [s]
+            When the close command was sent.
+        """
         self.advance_to(t_s)
         for j, (valve, on, off) in list(self.pulses.items()):
             if on >= t_s:
@@ -173,7 +220,7 @@ class ActuatorModel:
         """
         valve = np.asarray(valve, int)
         T = np.where(valve != 0, np.asarray(duration_s, float), 0.0)
-        st = self.plant.state
+        st = self._live().state
         on = Plant(self.params, t0_s=0.0, state=st.copy())
         off = Plant(self.params, t0_s=0.0, state=st.copy())
         ends = T + self.dead
@@ -209,6 +256,19 @@ class ActuatorModel:
         from the exponential inverse (:func:`pulse_for_elongation` on the held elongation),
         then ``rounds`` corrections of the elongation goal by the plant's own prediction.
 
+        Parameters
+        ----------
+        valve : ndarray (N,) int
+            ``Valve.INFLATE`` (1), ``Valve.VENT`` (-1) or 0 (no pulse) per actuator.
+        effect_m : ndarray (N,) [m]
+            The wanted length change at the aim time, relative to no pulse.
+        horizon_s : float [s]
+            The aim time after each pulse's end (inf: the settled length), as :meth:`simulate`.
+        max_s : float [s]
+            The longest opening.
+        rounds : int
+            Corrections on the plant at most.
+
         Returns
         -------
         T : ndarray (N,) [s]
@@ -218,7 +278,7 @@ class ActuatorModel:
         """
         valve = np.asarray(valve, int)
         effect = np.where(valve != 0, np.asarray(effect_m, float), 0.0)
-        y0 = self.plant.state.x_m.copy()
+        y0 = self._live().state.x_m.copy()
         y_goal = y0 + effect
         T = np.zeros(self.n)
         sim = None
@@ -260,14 +320,30 @@ class FillBudget:
         return self.fill_max_s - self.fill_s
 
     def add(self, j: int, valve: int, duration_s: float) -> None:
-        """Count ``duration_s`` [s] of ``valve`` on actuator j (negative: a pulse cut short)."""
+        """Count ``duration_s`` [s] of ``valve`` on actuator j (negative: a pulse cut short).
+
+        Parameters
+        ----------
+        j : int
+            The actuator (0-based, flat index).
+        valve : int
+            ``Valve.INFLATE`` (1) adds to the counter, ``Valve.VENT`` (-1) takes 1/3.5 of it off.
+        duration_s : float [s]
+            The opening (negative: the part of a pulse that did not run).
+        """
         if valve == Valve.INFLATE:
             self.fill_s[j] = max(0.0, self.fill_s[j] + duration_s)
         elif valve == Valve.VENT:
             self.fill_s[j] = max(0.0, self.fill_s[j] - duration_s / VENT_RATIO)
 
     def sync(self, reported_s) -> None:
-        """Take the firmware's reported counters (STA fills) when they are higher."""
+        """Take the firmware's reported counters (STA fills) when they are higher.
+
+        Parameters
+        ----------
+        reported_s : array_like (N,) [s]
+            The firmware's counters; ignored unless of shape (N,).
+        """
         r = np.asarray(reported_s, float)
         if r.shape == self.fill_s.shape:
             self.fill_s = np.maximum(self.fill_s, r)

@@ -30,9 +30,33 @@ class Device(Protocol):
     """What the loop needs of a device: :class:`softtwin.link.SerialLink`, the twin's
     ``VirtualDevice``, or a test double. Results have ``ok`` (bool) and ``reason`` (str)."""
 
-    def inflate(self, module: int, actuator: int, duration_s: float): ...
+    def inflate(self, module: int, actuator: int, duration_s: float):
+        """Open an actuator's inflation valve (the firmware's ``INF``).
 
-    def vent(self, module: int, actuator: int, duration_s: float): ...
+        Parameters
+        ----------
+        module : int
+            The module, 1-based.
+        actuator : int
+            The actuator within the module, 0-based.
+        duration_s : float [s]
+            How long the valve stays open (a newer command replaces it).
+        """
+        ...
+
+    def vent(self, module: int, actuator: int, duration_s: float):
+        """Open an actuator's vent valve (the firmware's ``VNT``).
+
+        Parameters
+        ----------
+        module : int
+            The module, 1-based.
+        actuator : int
+            The actuator within the module, 0-based.
+        duration_s : float [s]
+            How long the valve stays open (a newer command replaces it).
+        """
+        ...
 
     def close_all(self): ...
 
@@ -56,7 +80,15 @@ class Window:
         self.last = math.nan
 
     def add(self, r: np.ndarray, t_s: float) -> bool:
-        """Add the residual at ``t_s`` [s] (none at or before the last one's time); True if added."""
+        """Add the residual at ``t_s`` [s] (none at or before the last one's time); True if added.
+
+        Parameters
+        ----------
+        r : ndarray (N,) [m]
+            The residual l_obs - L_model.
+        t_s : float [s]
+            When it was observed.
+        """
         if self.n == 0:
             w = 1e-3
             if math.isnan(self.t0):
@@ -100,6 +132,12 @@ class LoopBase:
 
     #: A chained pulse is sent this long before the running one ends [s].
     CHAIN_LEAD_S = 0.05
+
+    # the move's state (set by _reset_move and start): None between moves / while running
+    target: np.ndarray | None  # (3,) [m]
+    platform: int | None
+    t_end: float | None  # when the move ended [s]
+    suspect: tuple | None
 
     def __init__(self, robot: Robot, device: Device, config: LoopConfig,
                  params: ActuatorParams | Sequence[ActuatorParams] | None = None, clock=None):
@@ -263,7 +301,13 @@ class LoopBase:
         return self.status()
 
     def stop(self, reason: str = "stopped") -> MoveStatus:
-        """Stop now: every valve closed (``device.close_all()``), mode "stopped"."""
+        """Stop now: every valve closed (``device.close_all()``), mode "stopped".
+
+        Parameters
+        ----------
+        reason : str
+            The stopped move's ``reason``.
+        """
         if self._active:
             self._finish(Mode.STOPPED, reason, close=True)
         else:

@@ -16,7 +16,15 @@ __all__ = ["Fault", "SensorChecks"]
 
 class Fault(NamedTuple):
     """A sensor fault: why (for the move's ``reason``) and the sensor to blame, if any
-    (``("imu", m)`` or ``("module", m)``, 1-based, :attr:`MoveStatus.suspect`)."""
+    (``("imu", m)`` or ``("module", m)``, 1-based, :attr:`MoveStatus.suspect`).
+
+    Attributes
+    ----------
+    reason : str
+        Why the move stops (its ``reason``).
+    suspect : tuple (str, int) or None
+        The sensor to blame, ``("imu", m)`` or ``("module", m)`` (m 1-based); None: none.
+    """
 
     reason: str
     suspect: tuple | None = None
@@ -47,16 +55,29 @@ class SensorChecks:
         self.frozen_bend_m = frozen_bend_m
         self.module_of = np.repeat(np.arange(geo.n_modules), geo.counts)  # 0-based
         self.index_in_module = np.concatenate([np.arange(n) for n in geo.counts])
-        self._imu_ref = None  # (roll, pitch, model bends) when each IMU's reading last changed
+        # (roll, pitch, model roll, model pitch), (M,) [rad] each, when each IMU's reading last changed
+        self._imu_ref: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def name(self, j: int) -> str:
-        """Actuator j as the wire names it, "module.actuator" (module 1-based)."""
+        """Actuator j as the wire names it, "module.actuator" (module 1-based).
+
+        Parameters
+        ----------
+        j : int
+            The actuator (0-based, flat index).
+        """
         return f"{self.module_of[j] + 1}.{self.index_in_module[j]}"
 
     def invalid(self, estimate) -> str:
         """Why the estimate cannot be used ("" when it can): not valid, not finite, or lengths
         no actuator can have (shorter than vented less ``implausible_m``, or longer than
-        the burst length plus it: a TOF reading 0 or its maximum)."""
+        the burst length plus it: a TOF reading 0 or its maximum).
+
+        Parameters
+        ----------
+        estimate : softtwin.observers.Estimate or None
+            The observation (``valid``, ``pose.lengths`` (N,) [m], ``pose.p_tip`` [m]).
+        """
         if estimate is None or not getattr(estimate, "valid", False):
             return "sensor invalid: the estimate is not valid (a sensor is marked invalid)"
         L = np.asarray(estimate.pose.lengths, float)
@@ -88,7 +109,15 @@ class SensorChecks:
         steps of the BNO055's 1/16 degree). Watched while ``moving`` (elsewhere the reference
         follows the readings); an estimate without angles is not. Bends of two modules that
         cancel in the world frame move a world-frame IMU by nothing, and are not taken for a
-        frozen one."""
+        frozen one.
+
+        Parameters
+        ----------
+        estimate : softtwin.observers.Estimate
+            The observation; its ``roll``, ``pitch`` (M,) [rad] are the IMUs' readings.
+        moving : bool
+            A move is running (its pulses are watched); False: the reference follows the readings.
+        """
         roll = getattr(estimate, "roll", None)
         pitch = getattr(estimate, "pitch", None)
         M = self.geo.n_modules
@@ -114,7 +143,15 @@ class SensorChecks:
     def inconsistent(self, y: np.ndarray, commanded_m: np.ndarray) -> Fault | None:
         """A window's innovation y (N,) [m] farther from the prediction than the commanded
         changes (N,) [m] can explain: more than ``jump_max_m + 0.35 |change|`` (a TOF reading 0,
-        a loose sensor)."""
+        a loose sensor).
+
+        Parameters
+        ----------
+        y : ndarray (N,) [m]
+            The window's innovation, mean residual less the mismatch estimate.
+        commanded_m : ndarray (N,) [m]
+            The model change the pulses since the last window commanded.
+        """
         allowed = self.jump_max_m + 0.35 * np.abs(commanded_m)
         if not np.any(np.abs(y) > allowed):
             return None

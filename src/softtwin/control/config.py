@@ -75,7 +75,8 @@ class Goal:
     @property
     def accept_m(self) -> float:
         """The observed error a move may end at, ``tolerance_m - margin_m`` [m]."""
-        return self.tolerance_m - self.margin_m
+        margin = self.tolerance_m / 2 if self.margin_m is None else self.margin_m  # None only before __post_init__
+        return self.tolerance_m - margin
 
     def adjusted(self, **changes) -> Goal:
         """A copy with ``changes`` (tolerance_m, margin_m, timeout_s), not checked: a front end
@@ -268,7 +269,21 @@ KEYWORDS: dict[str, str] = {f.name: group for group, cls in _GROUPS.items() for 
 
 @dataclass(frozen=True)
 class LoopConfig:
-    """All of a loop's tunables, by group."""
+    """All of a loop's tunables, by group.
+
+    Attributes
+    ----------
+    goal : Goal
+        When a move is over.
+    timing : Timing
+        When to look, and how long to open.
+    noise : Noise
+        How noisy the sensors and the model are.
+    safety : Safety
+        What keeps the robot whole.
+    reach : Reach
+        Where the IK may go.
+    """
 
     goal: Goal = field(default_factory=Goal)
     timing: Timing = field(default_factory=Timing)
@@ -305,7 +320,7 @@ class LoopConfig:
                 hints.append(f"{k!r}" + (f" (did you mean {near[0]!r}?)" if near else ""))
             raise TypeError(f"{owner}() got unexpected keyword argument(s) {', '.join(hints)}; "
                             f"its tunables are {', '.join(sorted(allowed))}")
-        per = {group: {} for group in _GROUPS}
+        per: dict[str, dict[str, object]] = {group: {} for group in _GROUPS}
         for k, v in kw.items():
             per[KEYWORDS[k]][k] = v
         return cls(**{group: _GROUPS[group](**values) for group, values in per.items()})

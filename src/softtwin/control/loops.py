@@ -123,7 +123,7 @@ class ClosedLoop(LoopBase):
             self.reason = fault.reason
             return False
         R = self._obs_R * (0.4 / max(duration_s, 0.05))
-        for j in np.flatnonzero(self._pending_valve):  # the response gain of each pulse's actuator
+        for j in map(int, np.flatnonzero(self._pending_valve)):  # the response gain of each pulse's actuator
             d = self._pending_change[j]
             if abs(d) > 3e-3 and not m.unknown[j]:
                 row = GainFilter.row(self._pending_valve[j])
@@ -267,8 +267,8 @@ class ClosedLoop(LoopBase):
         self.iterations += 1
         self.phase = Phase.PULSE
         self._chain = {}
-        for j in np.flatnonzero(valve):
-            res = self._open(int(j), int(valve[j]), float(T[j]), now_s)
+        for j in map(int, np.flatnonzero(valve)):
+            res = self._open(j, int(valve[j]), float(T[j]), now_s)
             if not getattr(res, "ok", False):
                 reason = getattr(res, "reason", "") or "refused"
                 detail = getattr(res, "detail", "")
@@ -301,6 +301,29 @@ class PIDLoop(LoopBase):
     the real robot. No creep, dead time or saturation model; the same limits on the targets and
     the same fill budget. Takes the tunables in :attr:`TUNABLES` (``margin_m`` 0 and no
     plausibility check, ``implausible_m`` 1 m, by default: the paper's loop had none).
+
+    Parameters
+    ----------
+    robot : Robot
+    device : Device
+        Gets ``inflate``/``vent``/``close_all`` calls (modules 1-based, actuators 0-based).
+    kp : float
+        Proportional gain (on the length error [m], gives u [m]).
+    ki : float
+        Integral gain (on the sum of the errors over the cycles of a move).
+    kd : float
+        Derivative gain (on the change of the error since the last cycle).
+    rate_in_m_s : float [m/s]
+        The linear actuator's inflation rate (venting is ``VENT_RATIO`` times slower).
+    max_iterations : int
+        Cycles per move (the real robot's cap: 20).
+    params : ActuatorParams or sequence (N,), optional
+        The actuator model that tracks the commands (default the robot's ``[actuator]`` table).
+    clock : callable () -> float [s], or object with ``now()``, optional
+        Stamps the commands when they are sent (see :class:`LoopBase`).
+    **tunables
+        The fields of :mod:`softtwin.control.config` named in :attr:`TUNABLES`; another name is
+        a TypeError.
     """
 
     #: The tunables the PID uses (a subset of :class:`ClosedLoop`'s).
@@ -369,7 +392,7 @@ class PIDLoop(LoopBase):
         if not send.any():
             self._begin_settle(now_s)
             return
-        for j in np.flatnonzero(send):
+        for j in map(int, np.flatnonzero(send)):
             res = self._send(j, int(valve[j]), float(T[j]), now_s)
             if not getattr(res, "ok", False):
                 self._finish(Mode.FAILED, f"device refused a pulse: {getattr(res, 'reason', '')}", close=True)

@@ -105,6 +105,15 @@ class MismatchFilter:
         One reading is noisier than a window mean (1.5 x), with the same structure (a module's
         TOF error is common to its actuators); plus the residual itself:
         b = z, P = 1.5^2 R + diag(z^2) on ``mask``, uncorrelated with the others.
+
+        Parameters
+        ----------
+        mask : ndarray (N,) bool
+            The actuators to (re)start.
+        z : ndarray (N,) [m]
+            The residual l_obs - L_model of one reading.
+        R : ndarray (N, N) [m^2]
+            A window's observation covariance (:func:`observation_covariance`).
         """
         self.x = np.where(mask, z, self.x)
         P = self.P
@@ -117,17 +126,47 @@ class MismatchFilter:
 
     def predict_pulse(self, j: int, d: float, g: float, sigma_g: float) -> None:
         """A pulse of actuator j changes the model by d [m]; the actuator gives g times it, known to
-        a relative ``sigma_g``."""
+        a relative ``sigma_g``.
+
+        Parameters
+        ----------
+        j : int
+            The actuator (0-based, flat index).
+        d : float [m]
+            The pulse's model change.
+        g : float
+            The actuator's response gain for the pulse's direction.
+        sigma_g : float
+            Its relative uncertainty.
+        """
         self.x[j] += (g - 1.0) * d  # b_j += (g_j - 1) d_j
         self.P[j, j] += (sigma_g * d) ** 2  # P_jj += (sigma_g d_j)^2
 
     def predict(self, now_s: float, drift_sigma_m: float) -> None:
-        """Drift up to ``now_s`` [s] since the last update, ``drift_sigma_m`` [m / sqrt(s)]."""
+        """Drift up to ``now_s`` [s] since the last update, ``drift_sigma_m`` [m / sqrt(s)].
+
+        Parameters
+        ----------
+        now_s : float [s]
+            The time to drift to (nothing before the first update).
+        drift_sigma_m : float [m / sqrt(s)]
+            The mismatch's process noise.
+        """
         if math.isfinite(self.t):
             self.P[np.diag_indices_from(self.P)] += drift_sigma_m ** 2 * max(0.0, now_s - self.t)  # P += q dt I
 
     def update(self, z: np.ndarray, R: np.ndarray, now_s: float) -> None:
-        """Fuse a window's mean residual z (N,) [m] of covariance R (N, N) [m^2] (Joseph form)."""
+        """Fuse a window's mean residual z (N,) [m] of covariance R (N, N) [m^2] (Joseph form).
+
+        Parameters
+        ----------
+        z : ndarray (N,) [m]
+            The window's mean residual l_obs - L_model.
+        R : ndarray (N, N) [m^2]
+            Its covariance.
+        now_s : float [s]
+            When it was observed (the filter's time from then on).
+        """
         y = z - self.x  # innovation
         P = self.prior()
         K = np.linalg.solve(P + R, P).T  # K = P (P + R)^-1 (P, R symmetric)
@@ -171,15 +210,33 @@ class GainFilter:
 
     @staticmethod
     def row(valve: int) -> int:
-        """0 for a fill, 1 for a vent."""
+        """0 for a fill, 1 for a vent.
+
+        Parameters
+        ----------
+        valve : int
+            ``Valve.INFLATE`` (1) or ``Valve.VENT`` (-1).
+        """
         return 0 if valve == Valve.INFLATE else 1
 
     def of(self, valve: np.ndarray) -> np.ndarray:
-        """The gain (N,) each actuator's valve (N,) would act with (a fill's where closed)."""
+        """The gain (N,) each actuator's valve (N,) would act with (a fill's where closed).
+
+        Parameters
+        ----------
+        valve : ndarray (N,) int
+            ``Valve.INFLATE`` (1), ``Valve.VENT`` (-1) or 0 per actuator.
+        """
         return np.where(valve == Valve.VENT, self.g[1], self.g[0])
 
     def known_for(self, valve: np.ndarray) -> np.ndarray:
-        """Whether that gain (N,) has been measured."""
+        """Whether that gain (N,) has been measured.
+
+        Parameters
+        ----------
+        valve : ndarray (N,) int
+            ``Valve.INFLATE`` (1), ``Valve.VENT`` (-1) or 0 (a fill's) per actuator.
+        """
         return self.known[np.where(valve == Valve.VENT, 1, 0), np.arange(self.g.shape[1])]
 
     def fill_gain(self) -> np.ndarray:
@@ -189,7 +246,23 @@ class GainFilter:
     def update(self, row: int, j: int, y: float, d: float, P_jj: float, R_jj: float) -> None:
         """Fuse the innovation y [m] of actuator j after a model change d [m] (H = d); its noise
         is the mismatch's P_jj plus the window's R_jj [m^2] (the pulse's share in P counted
-        again, on the safe side)."""
+        again, on the safe side).
+
+        Parameters
+        ----------
+        row : int
+            0: the fill gain, 1: the vent gain (:meth:`row`).
+        j : int
+            The actuator (0-based, flat index).
+        y : float [m]
+            Its innovation in the window after the pulse.
+        d : float [m]
+            The pulse's model change.
+        P_jj : float [m^2]
+            The mismatch's variance of actuator j.
+        R_jj : float [m^2]
+            The window's observation variance of actuator j.
+        """
         V = self.V[row, j]
         K = V * d / (V * d * d + P_jj + R_jj)  # K = V H / (H V H + R)
         self.g[row, j] = float(np.clip(self.g[row, j] + K * y, 0.7, 1.4))  # g += K y
@@ -197,5 +270,13 @@ class GainFilter:
         self.known[row, j] = True
 
     def predict(self, row: int, j: int) -> None:
-        """One step of process noise: V += Q."""
+        """One step of process noise: V += Q.
+
+        Parameters
+        ----------
+        row : int
+            0: the fill gain, 1: the vent gain.
+        j : int
+            The actuator (0-based, flat index).
+        """
         self.V[row, j] += self.Q

@@ -35,7 +35,14 @@ class _Box(kin.Geometry):
 
 
 def boxed(geo: kin.Geometry, lo_m, hi_m) -> kin.Geometry:
-    """``geo`` with per-actuator length limits (N,) [m] (for :func:`solve_target`)."""
+    """``geo`` with per-actuator length limits (N,) [m] (for :func:`solve_target`).
+
+    Parameters
+    ----------
+    geo : Geometry
+    lo_m, hi_m : array_like (N,) [m]
+        The lowest and highest length of each actuator.
+    """
     base = {f.name: getattr(geo, f.name) for f in fields(kin.Geometry)}
     return _Box(**base, lo_flat=np.asarray(lo_m, float), hi_flat=np.asarray(hi_m, float))
 
@@ -46,6 +53,19 @@ def solve_target(geo: kin.Geometry, target_m, platform: int | None, initial_m, t
     Starts from ``initial_m`` (the current lengths: least motion); if that does not reach the
     target (a local minimum), retries from mid-range and a few fixed corners of the length box,
     and returns the best.
+
+    Parameters
+    ----------
+    geo : Geometry
+        The robot, with the length limits the solution stays within.
+    target_m : array_like (3,) [m]
+        World position.
+    platform : int or None
+        The upper platform, 1..M (None: the tip).
+    initial_m : ndarray (N,) [m]
+        The current lengths.
+    tries : int
+        Starts besides ``initial_m`` (mid-range first, then seeded random points of the box).
     """
     M = geo.n_modules
     k = M if platform is None else int(platform) - 1
@@ -92,6 +112,17 @@ class Limits:
 
     @classmethod
     def of(cls, geo: kin.Geometry, margin_m: float, burst_m: float) -> Limits:
+        """The limits of a robot.
+
+        Parameters
+        ----------
+        geo : Geometry
+            The robot, with its length_min and length_max.
+        margin_m : float [m]
+            Commanded lengths stay this far inside them (``limit_margin_m``).
+        burst_m : float [m]
+            The burst length (``actuator.burst_length_mm``).
+        """
         lo, hi = geo.flat_limits()
         # IK inside the limits less the margin (Geometry is frozen: a shrunk copy)
         geo_ik = replace(geo, length_min=geo.length_min + margin_m, length_max=geo.length_max - margin_m)
@@ -143,7 +174,13 @@ class Planner:
         return bool(np.isfinite(self.pin_lo).any() or np.isfinite(self.pin_hi).any())
 
     def pin(self, l_hat: np.ndarray) -> None:
-        """Pin the actuators the bound held back where they are, l_hat (N,) [m] (+- ``PIN_SLACK_M``)."""
+        """Pin the actuators the bound held back where they are, l_hat (N,) [m] (+- ``PIN_SLACK_M``).
+
+        Parameters
+        ----------
+        l_hat : ndarray (N,) [m]
+            The estimated lengths now.
+        """
         held = self.capped & (self.capped_valve == Valve.INFLATE)
         self.pin_hi = np.where(held, l_hat + self.PIN_SLACK_M, self.pin_hi)
         held = self.capped & (self.capped_valve == Valve.VENT)
@@ -228,7 +265,17 @@ class Planner:
         return best
 
     def time_cost(self, goal, l_hat, n_free: int) -> float:
-        """Longest valve time to go from l_hat to ``goal`` (+ 5 % of the total) [s]."""
+        """Longest valve time to go from l_hat to ``goal`` (+ 5 % of the total) [s].
+
+        Parameters
+        ----------
+        goal : ndarray (N,) [m]
+            The lengths to go to.
+        l_hat : ndarray (N,) [m]
+            The lengths now.
+        n_free : int
+            Only the first ``n_free`` actuators count.
+        """
         T = self.model.opening_times(np.where(np.arange(len(goal)) < n_free, goal - l_hat, 0.0))
         return float(np.max(T) + 0.05 * np.sum(T))
 
@@ -237,7 +284,15 @@ class Planner:
         """Valve (N,) int and opening time (N,) [s] per actuator that bring l_hat to ``lengths``
         (N,) [m] (clipped to the commanded limits) ``aim_horizon_s`` after each pulse's end,
         bounded (:meth:`durations`); only the first ``n_free`` actuators move, changes below
-        ``deadband_m`` are not commanded. Not yet within the fill budget, nor rounded."""
+        ``deadband_m`` are not commanded. Not yet within the fill budget, nor rounded.
+
+        Parameters
+        ----------
+        lengths : ndarray (N,) [m]
+            The lengths to go to (the IK solution).
+        n_free : int
+            Actuators that may move (those of modules 1..k+1).
+        """
         model, lim = self.model, self.limits
         goal = np.clip(lengths, lim.lo_cmd, lim.hi_cmd)
         N = self.geo.n_actuators
@@ -273,6 +328,17 @@ class Planner:
         say (a suspiciously low height), the commands alone never take the model more than
         ``bias_allow_m`` past a limit. A pulse that would cross is shortened (and marked
         :attr:`capped`); the settled length is kept inside the limits too.
+
+        Parameters
+        ----------
+        valve : ndarray (N,) int
+            ``Valve.INFLATE`` (1), ``Valve.VENT`` (-1) or 0 per actuator.
+        goal : ndarray (N,) [m]
+            The lengths to reach at the aim time.
+        g : ndarray (N,)
+            The learned response gain of each actuator for its valve (:meth:`GainFilter.of`).
+        H : float [s]
+            The aim time after each pulse's end (``aim_horizon_s``).
         """
         model, lim, noise = self.model, self.limits, self.noise
         b = self.mismatch.x

@@ -86,7 +86,19 @@ class SensorHealth:
 
     # --- readings ------------------------------------------------------------------------------
     def on_tof(self, i: int, ok: bool, distance_m: float | None, t_s: float) -> bool:
-        """A TOF frame of module ``i`` (0-based) arrived at ``t_s``; True when its reading is usable."""
+        """A TOF frame of module ``i`` (0-based) arrived at ``t_s``; True when its reading is usable.
+
+        Parameters
+        ----------
+        i : int
+            module index, 0-based.
+        ok : bool
+            the frame's status is OK.
+        distance_m : float or None [m]
+            the reading (None: none).
+        t_s : float [s]
+            arrival time.
+        """
         self.tof_ok[i] = bool(ok)
         self.tof_t[i] = t_s
         usable = bool(ok) and distance_m is not None
@@ -98,7 +110,19 @@ class SensorHealth:
         return usable
 
     def on_imu(self, i: int, ok: bool, roll_rad: float, pitch_rad: float, t_s: float) -> bool:
-        """An IMU frame of module ``i`` (0-based) arrived at ``t_s``; True when its angles are usable."""
+        """An IMU frame of module ``i`` (0-based) arrived at ``t_s``; True when its angles are usable.
+
+        Parameters
+        ----------
+        i : int
+            module index, 0-based.
+        ok : bool
+            the frame's status is OK.
+        roll_rad, pitch_rad : float [rad]
+            the angles.
+        t_s : float [s]
+            arrival time.
+        """
         self.imu_ok[i] = bool(ok)
         self.imu_t[i] = t_s
         if ok:
@@ -114,14 +138,26 @@ class SensorHealth:
                 [ok and f is None for ok, f in zip(self.imu_ok, self.imu_frozen)])
 
     def bad_modules(self, now_s: float) -> list[int]:
-        """Modules (1-based) with a sensor not OK, marked frozen or stale at ``now_s``."""
+        """Modules (1-based) with a sensor not OK, marked frozen or stale at ``now_s``.
+
+        Parameters
+        ----------
+        now_s : float [s]
+            the time to judge freshness at (the clock of ``on_tof``/``on_imu``).
+        """
         tof_ok, imu_ok = self.ok_now()
         return [i + 1 for i in range(self.n)
                 if not (tof_ok[i] and imu_ok[i] and now_s - self.tof_t[i] < TOF_FRESH_S
                         and now_s - self.imu_t[i] < IMU_FRESH_S)]
 
     def all_ok(self, now_s: float) -> bool:
-        """Every sensor OK, not frozen and fresh at ``now_s``."""
+        """Every sensor OK, not frozen and fresh at ``now_s``.
+
+        Parameters
+        ----------
+        now_s : float [s]
+            the time to judge freshness at.
+        """
         return not self.bad_modules(now_s)
 
     def frozen(self) -> list[int]:
@@ -129,7 +165,13 @@ class SensorHealth:
         return [i for i in range(self.n) if self.imu_frozen[i] is not None or self.tof_frozen[i] is not None]
 
     def describe(self, now_s: float) -> str:
-        """Why the sensors are not all valid, for the operator ("" when they are)."""
+        """Why the sensors are not all valid, for the operator ("" when they are).
+
+        Parameters
+        ----------
+        now_s : float [s]
+            the time to judge freshness at.
+        """
         bad = self.bad_modules(now_s)
         if not bad:
             return ""
@@ -141,9 +183,20 @@ class SensorHealth:
                 + "; valid again when its reading changes)")
         return msg
 
-    def mark_frozen(self, suspect) -> bool:
-        """After the loop stopped a move for a sensor (``MoveStatus.suspect``, ``(kind, module)``
-        with kind ``imu`` or ``module``): mark that sensor frozen at its reading. True if one was."""
+    def mark_frozen(self, suspect: tuple[str, int] | None) -> bool:
+        """After the loop stopped a move for a sensor: mark that sensor frozen at its reading.
+
+        Parameters
+        ----------
+        suspect : (str, int) or None
+            ``MoveStatus.suspect``: ``(kind, module)``, kind ``"imu"`` or ``"module"`` (its TOF),
+            module 1-based; None: nothing to mark.
+
+        Returns
+        -------
+        bool
+            True if a sensor was marked.
+        """
         if suspect is None or not 0 < suspect[1] <= self.n:
             return False
         kind, i = suspect[0], suspect[1] - 1

@@ -152,6 +152,11 @@ class ActuatorParams:
     def from_table(cls, table: Mapping[str, float] | None) -> "ActuatorParams":
         """From a robot TOML ``[actuator]`` table (missing keys take the defaults).
 
+        Parameters
+        ----------
+        table : mapping of str to float, or None
+            the table, keys as the attributes (None: all defaults).
+
         Raises ValueError naming an unknown key or a bad value.
         """
         table = dict(table or {})
@@ -233,6 +238,13 @@ class PlantState:
 
     @classmethod
     def rest(cls, n: int) -> "PlantState":
+        """n actuators at rest: no air, no creep, no memory, none burst.
+
+        Parameters
+        ----------
+        n : int
+            number of actuators.
+        """
         z = np.zeros(n)
         return cls(z.copy(), z.copy(), z.copy(), np.zeros(n, bool))
 
@@ -294,7 +306,17 @@ def _advance(p: _P, y0, c0, m0, burst, valve, h):
 
 @dataclass(frozen=True)
 class BurstEvent:
-    """An actuator's length crossed its burst length."""
+    """An actuator's length crossed its burst length.
+
+    Attributes
+    ----------
+    t_s : float [s]
+        when, plant time.
+    actuator : int
+        which, 0-based.
+    length_m : float [m]
+        its length then.
+    """
 
     t_s: float
     actuator: int
@@ -365,7 +387,13 @@ class Plant:
         return self.state.burst.copy()
 
     def moving(self, threshold_m_s: float = 1e-3) -> np.ndarray:
-        """Mask (n,) bool: actuators moving faster than ``threshold_m_s`` (1 mm/s)."""
+        """Mask (n,) bool: actuators moving faster than ``threshold_m_s``.
+
+        Parameters
+        ----------
+        threshold_m_s : float [m/s]
+            speed limit of "still" (default 1 mm/s).
+        """
         return np.abs(self.velocities_m_s) > threshold_m_s
 
     def _effective(self, t: float) -> np.ndarray:
@@ -445,9 +473,9 @@ def _schedule(pulses: Iterable[tuple[float, int, float]], dead: float) -> tuple[
         pts.append((end + dead, int(Valve.CLOSED)))
     if not pts:
         return np.zeros(0), np.zeros(0, int)
-    t = np.array([q[0] for q in pts])
-    v = np.array([q[1] for q in pts], int)
-    return t, v
+    times = np.array([q[0] for q in pts])
+    states = np.array([q[1] for q in pts], int)
+    return times, states
 
 
 def replay(
@@ -628,6 +656,8 @@ def linear_model_mm(cumulative_inflation_s: np.ndarray, rest_mm: float = 47.0, m
     rest_mm : float [mm]
         47 upstream; the comparisons in docs/twin.md use each file's measured rest instead
         (the charitable reading: the rest offset of the bench is not the model's error).
+    mm_per_s : float [mm/s]
+        elongation per second of cumulative inflation: 15.5 upstream (31 mm per 2 s).
 
     Returns
     -------

@@ -55,6 +55,11 @@ def sanitize_namespace(name: str) -> str:
 
     ROS names are ``[A-Za-z_][A-Za-z0-9_]*`` per token; tokens are separated by ``/``.
     Leading and trailing slashes are dropped (frame ids must not start with ``/``).
+
+    Parameters
+    ----------
+    name : str
+        any name, e.g. the robot's.
     """
     tokens = []
     for tok in str(name).strip().strip("/").split("/"):
@@ -90,7 +95,13 @@ class FrameNames:
             object.__setattr__(self, "world", f"{self.ns}/world")
 
     def platform(self, i: int) -> str:
-        """Upper platform of module ``i`` (1-based)."""
+        """Frame id of the upper platform of module ``i``.
+
+        Parameters
+        ----------
+        i : int
+            1-based module index.
+        """
         return f"{self.ns}/platform_{i}"
 
     @property
@@ -98,15 +109,33 @@ class FrameNames:
         return f"{self.ns}/tip"
 
     def tof(self, i: int) -> str:
-        """TOF of module ``i`` (1-based)."""
+        """Frame id of the TOF of module ``i``.
+
+        Parameters
+        ----------
+        i : int
+            1-based module index.
+        """
         return f"{self.ns}/tof_{i}"
 
     def imu(self, i: int) -> str:
-        """IMU of module ``i``: mounted on the upper platform, so its frame is that platform's."""
+        """Frame id of the IMU of module ``i``: on the upper platform, so that platform's.
+
+        Parameters
+        ----------
+        i : int
+            1-based module index.
+        """
         return self.platform(i)
 
     def topic(self, name: str) -> str:
-        """``/<ns>/<name>`` (absolute, so a node namespace cannot double it)."""
+        """``/<ns>/<name>`` (absolute, so a node namespace cannot double it).
+
+        Parameters
+        ----------
+        name : str
+            topic name within the namespace, e.g. ``"joint_states"``.
+        """
         return f"/{self.ns}/{name}"
 
 
@@ -116,6 +145,11 @@ def imu_orientation(roll_rad: float, pitch_rad: float) -> np.ndarray:
     R e_z = [sin p, -sin r cos p, cos r cos p] is the reported platform normal, so this is the
     orientation of the IMU (= its platform) in the IMU's reference frame (the world for a
     gravity-referenced IMU) with the unmeasured yaw set to 0. Closed form: q = q_x(roll) q_y(pitch).
+
+    Parameters
+    ----------
+    roll_rad, pitch_rad : float [rad]
+        the IMU's angles.
     """
     sr, cr = math.sin(roll_rad / 2), math.cos(roll_rad / 2)
     sp, cp = math.sin(pitch_rad / 2), math.cos(pitch_rad / 2)
@@ -128,13 +162,26 @@ def imu_orientation_covariance(sigma_rad: float, yaw_var_rad2: float = 1e6) -> t
     Roll and pitch get ``sigma_rad**2``; yaw is not measured (platforms do not twist, and the
     IMUs' yaw is not used), so it gets a huge variance: the orientation carries no yaw
     information, as REP-145 asks for a quantity that is partly unknown.
+
+    Parameters
+    ----------
+    sigma_rad : float [rad]
+        standard deviation of roll and pitch.
+    yaw_var_rad2 : float [rad^2]
+        variance given to the unmeasured yaw.
     """
     v = float(sigma_rad) ** 2
     return (v, 0.0, 0.0, 0.0, v, 0.0, 0.0, 0.0, float(yaw_var_rad2))
 
 
 def tof_frame_rotation(R_lower) -> np.ndarray:
-    """World orientation (..., 3, 3) of TOF frames from their lower platforms' orientations."""
+    """World orientation (..., 3, 3) of TOF frames from their lower platforms' orientations.
+
+    Parameters
+    ----------
+    R_lower : array_like (..., 3, 3)
+        world orientation of the lower platforms.
+    """
     return np.asarray(R_lower, float) @ R_TOF
 
 
@@ -144,6 +191,13 @@ def frame_transforms(pose: kin.Pose, names: FrameNames) -> list[tuple[str, np.nd
     Frames: ``platform_1..M`` (upper platforms), ``tip`` (oriented like the last platform),
     ``tof_1..M`` (at the lower platform centres, x along their z axes). Rows with a NaN pose
     (not yet observable) are left out.
+
+    Parameters
+    ----------
+    pose : softtwin.kinematics.Pose
+        unbatched: p_upper (M, 3) [m], ...
+    names : FrameNames
+        the robot namespace's frame ids.
     """
     p_up = np.asarray(pose.p_upper, float)
     R_up = np.asarray(pose.R_upper, float)
@@ -166,7 +220,13 @@ def frame_transforms(pose: kin.Pose, names: FrameNames) -> list[tuple[str, np.nd
 
 
 def joint_names(robot: Robot) -> list[str]:
-    """``m1_a0, m1_a1, ..., mM_a(n-1)``: one joint per actuator, modules in order."""
+    """``m1_a0, m1_a1, ..., mM_a(n-1)``: one joint per actuator, modules in order.
+
+    Parameters
+    ----------
+    robot : Robot
+        the robot description.
+    """
     return [f"m{i + 1}_a{j}" for i, m in enumerate(robot.modules) for j in range(m.actuators)]
 
 
@@ -176,6 +236,15 @@ def parse_target_frame(frame_id: str, names: FrameNames, n_modules: int) -> int 
     Accepted: ``<ns>/platform_<i>`` or ``platform_<i>`` (module i's upper platform),
     ``<ns>/tip``, ``tip`` or an empty frame id (the tip). The position itself is always in the
     world frame.
+
+    Parameters
+    ----------
+    frame_id : str
+        the target message's ``header.frame_id``.
+    names : FrameNames
+        the robot namespace's frame ids.
+    n_modules : int
+        number of modules M.
 
     Raises
     ------
@@ -206,6 +275,8 @@ def pose_from_state(robot: Robot, positions_m, normals, lengths_m, tip_m) -> kin
 
     Parameters
     ----------
+    robot : Robot
+        the robot description (module count, platform heights).
     positions_m : array_like (M, 3) [m]
     normals : array_like (M, 3)
     lengths_m : array_like (N,) [m] (NaN allowed)

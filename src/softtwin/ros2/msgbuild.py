@@ -136,12 +136,21 @@ def _compile(out: Path, sources: list[Path], libs: list[str], includes: list[Pat
 
 
 def build_wheel(wheel_dir: Path, prefix: Path | None = None) -> Path:
-    """Generate, compile and pack ``tf2_msgs`` into a wheel; return the wheel's path."""
+    """Generate, compile and pack ``tf2_msgs`` into a wheel; return the wheel's path.
+
+    Parameters
+    ----------
+    wheel_dir : Path
+        folder the wheel is written to.
+    prefix : Path, optional
+        the ROS 2 (Python) installation with ``rosidl`` and ``geometry_msgs`` (default
+        ``sys.prefix``).
+    """
     prefix = Path(prefix or sys.prefix)
     import numpy
 
-    with tempfile.TemporaryDirectory(prefix="softtwin-tf2-msgs-") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="softtwin-tf2-msgs-") as tmp_dir:
+        tmp = Path(tmp_dir)
         src, gen, inc, lib = tmp / "src", tmp / "gen", tmp / "include", tmp / "lib"
         (src / "msg").mkdir(parents=True)
         (src / "msg" / "TFMessage.idl").write_text(TF_MESSAGE_IDL)
@@ -182,8 +191,8 @@ def build_wheel(wheel_dir: Path, prefix: Path | None = None) -> Path:
         first, rest = jobs[0], jobs[1:]
         _compile(first[0], first[1], first[2], includes, lib_dirs, first[3], first[4])
         with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
-            for f in [pool.submit(_compile, o, s, libs, includes, lib_dirs, r, x) for o, s, libs, r, x in rest]:
-                f.result()
+            for job in [pool.submit(_compile, o, s, libs, includes, lib_dirs, r, x) for o, s, libs, r, x in rest]:
+                job.result()
         _compile(lib / "libtf2_msgs__rosidl_generator_py.so", [gen / "py" / "msg" / "_tf_message_s.c"],
                  ["tf2_msgs__rosidl_generator_c", "geometry_msgs__rosidl_generator_py"] + _DEPS_C,
                  includes, lib_dirs, rp, False, strict=False)
@@ -255,6 +264,13 @@ def _write_wheel(path: Path, files: dict[str, bytes], tag: str, plat: str) -> No
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``python -m softtwin.ros2.msgbuild [--force] [--wheel-dir DIR] [--no-install]``.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments (default ``sys.argv[1:]``).
+    """
     ap = argparse.ArgumentParser(prog="python -m softtwin.ros2.msgbuild", description=__doc__.splitlines()[0])
     ap.add_argument("--force", action="store_true", help="rebuild even if tf2_msgs already imports")
     ap.add_argument("--wheel-dir", type=Path, help="keep the wheel in this folder (default: a temporary one)")

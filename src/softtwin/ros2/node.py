@@ -30,6 +30,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import threading
 import time
 
 import numpy as np
@@ -197,8 +198,16 @@ class BridgeNode(Node):
             self._make_sensor_publishers()
         self.get_logger().info(f"robot description changed: {robot.n_modules} modules")
 
-    def publish_snapshot(self, snap: Snapshot, stamp) -> None:
-        """Joint states, TF, tip pose, markers and the move status of one snapshot."""
+    def publish_snapshot(self, snap: Snapshot, stamp: TimeMsg) -> None:
+        """Joint states, TF, tip pose, markers and the move status of one snapshot.
+
+        Parameters
+        ----------
+        snap : Snapshot
+            the robot now.
+        stamp : builtin_interfaces.msg.Time
+            the messages' header stamp.
+        """
         pose = snap.pose
         status = {"mode": snap.mode, "link": snap.link, "valid": snap.valid,
                   "error_m": None if not math.isfinite(snap.error_m) else round(snap.error_m, 6),
@@ -240,10 +249,17 @@ class BridgeNode(Node):
         self.pub_markers.publish(self.markers(snap, stamp))
         self.published += 1
 
-    def markers(self, snap: Snapshot, stamp) -> MarkerArray:
+    def markers(self, snap: Snapshot, stamp: TimeMsg) -> MarkerArray:
         """Platform discs (cylinders), actuators (one line list), the target (a sphere).
 
         What is drawn, its sizes and colours: :mod:`softtwin.viz.scene` (the Foxglove scene's).
+
+        Parameters
+        ----------
+        snap : Snapshot
+            the robot now.
+        stamp : builtin_interfaces.msg.Time
+            the markers' header stamp.
         """
         out = MarkerArray()
         if self._geo is None or self._geo[0] is not self.robot:
@@ -332,8 +348,16 @@ class BridgeNode(Node):
             self.pub_imu[i].publish(m)
 
 
-def spin(node: BridgeNode, stop_event=None) -> None:
-    """Spin until Ctrl-C / SIGTERM (rclpy's signal handlers) or ``stop_event``."""
+def spin(node: BridgeNode, stop_event: threading.Event | None = None) -> None:
+    """Spin until Ctrl-C / SIGTERM (rclpy's signal handlers) or ``stop_event``.
+
+    Parameters
+    ----------
+    node : BridgeNode
+        the node to spin.
+    stop_event : threading.Event, optional
+        set to stop spinning (checked every 0.1 s).
+    """
     from rclpy.executors import SingleThreadedExecutor
 
     ex = SingleThreadedExecutor()

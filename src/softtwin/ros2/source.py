@@ -30,6 +30,7 @@ import threading
 import time
 import urllib.parse
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -37,6 +38,14 @@ from .. import kinematics as kin
 from ..estimation.health import SETTLE_AFTER_VENT_S, SensorHealth
 from ..robot import Robot, firmware_mismatch, robot_from_dict
 from ..server.safety import LoopWatchdog
+
+if TYPE_CHECKING:
+    from ..control import ClosedLoop
+    from ..link import SerialLink
+    from ..observers import Estimate
+    from ..server.safety import GuardedDevice
+    from ..server.sim import SimTwin
+    from ..twin.pty import PtyTwin
 
 __all__ = ["SensorEvent", "Snapshot", "Source", "LocalSource", "ServerSource", "parse_server_url"]
 
@@ -118,6 +127,13 @@ class Source:
     robot: Robot
 
     def start(self, timeout_s: float = 10.0) -> "Source":
+        """Connect to the robot; return self.
+
+        Parameters
+        ----------
+        timeout_s : float [s]
+            longest wait for the robot (handshake, or the server's robot description).
+        """
         raise NotImplementedError
 
     def close(self) -> None:
@@ -130,6 +146,15 @@ class Source:
         raise NotImplementedError
 
     def move(self, target_m, platform: int | None) -> tuple[bool, str]:
+        """Ask for a closed-loop move; the outcome shows in later snapshots (mode, reason).
+
+        Parameters
+        ----------
+        target_m : array_like (3,) [m]
+            target position, world frame.
+        platform : int or None
+            1-based platform to move there (None: the tip).
+        """
         raise NotImplementedError
 
     def stop_move(self) -> tuple[bool, str]:
@@ -187,17 +212,17 @@ class LocalSource(Source):
         self.move_timeout_s = float(move_timeout_s)
         self.sim_seed = int(sim_seed)
         self.period_s = float(period_s)
-        self.twin = None
-        self.link = None
-        self.guard = None
-        self.controller = None
+        self.twin: PtyTwin | SimTwin | None = None
+        self.link: SerialLink | None = None
+        self.guard: GuardedDevice | None = None
+        self.controller: ClosedLoop | None = None
         M = robot.n_modules
         self._inbox: collections.deque = collections.deque(maxlen=4096)
         self._events: collections.deque = collections.deque(maxlen=4096)
         self._commands: queue.Queue = queue.Queue()
         self._lock = threading.Lock()
         self._snap = Snapshot(time.monotonic(), valves="-" * robot.n_actuators)
-        self._estimate = None
+        self._estimate: Estimate | None = None
         self._t_offset: float | None = None
         self._obs_last_t = -math.inf
         self.health = SensorHealth(M)  # the server's sensor rules (freshness, frozen sensors)
@@ -218,11 +243,17 @@ class LocalSource(Source):
 
     # --- life cycle ----------------------------------------------------------------------------
     def start(self, timeout_s: float = 10.0) -> "LocalSource":
-        """Start the twin (``--sim``), the link and the loop; wait up to ``timeout_s`` for ready."""
+        """Start the twin (``--sim``), the link and the loop; wait for ready.
+
+        Parameters
+        ----------
+        timeout_s : float [s]
+            longest wait for the handshake (the link keeps trying after it).
+        """
         from ..link import SerialLink
         from ..server.safety import GuardedDevice
 
-        kw = {}
+        kw: dict[str, Any] = {}
         port = self.port
         if port is None:
             baud = 115200 if self.robot.n_actuators <= 9 else 1_000_000
@@ -276,7 +307,15 @@ class LocalSource(Source):
 
     # --- commands ------------------------------------------------------------------------------
     def move(self, target_m, platform: int | None) -> tuple[bool, str]:
-        """Queue a closed-loop move; the outcome shows in later snapshots (mode, reason)."""
+        """Queue a closed-loop move; the outcome shows in later snapshots (mode, reason).
+
+        Parameters
+        ----------
+        target_m : array_like (3,) [m]
+            target position, world frame.
+        platform : int or None
+            1-based platform to move there (None: the tip).
+        """
         target = np.asarray(target_m, float).reshape(-1)
         if target.size != 3 or not np.all(np.isfinite(target)):
             return False, f"target must be 3 finite coordinates [m], got {target.tolist()}"
@@ -326,20 +365,26 @@ class LocalSource(Source):
         if state != "ready" and self.guard is not None:
             self.guard.disarm()
 
+    def _guarded(self) -> GuardedDevice:
+        """The link's guard: made by :meth:`start` before the loop and the watchdog run."""
+        if self.guard is None:
+            raise RuntimeError("LocalSource: not started")
+        return self.guard
+
     def _on_stall(self, gap: float) -> None:
         """Watchdog thread: the loop thread is stuck while a move runs: close the valves now."""
-        self.guard.halt(f"bridge loop stalled {gap * 1e3:.0f} ms")
+        self._guarded().halt(f"bridge loop stalled {gap * 1e3:.0f} ms")
         self._mode, self._reason = "stopped", f"bridge loop stalled for {gap * 1e3:.0f} ms: valves closed"
 
     def _controller(self):
         if self.controller is None:
             from ..control import ClosedLoop
 
-            info = self.link.info
+            info = self.link.info if self.link is not None else None
             kw = {}
             if info is not None and getattr(info, "pulse_max_s", 0):
                 kw = {"pulse_max_s": info.pulse_max_s, "fill_max_s": info.fill_max_s}
-            self.controller = ClosedLoop(self.robot, self.guard, tolerance_m=self.tolerance_m,
+            self.controller = ClosedLoop(self.robot, self._guarded(), tolerance_m=self.tolerance_m,
                                          margin_m=min(1e-3, self.tolerance_m / 3),
                                          timeout_s=self.move_timeout_s, **kw)
         return self.controller
@@ -378,7 +423,7 @@ class LocalSource(Source):
             self._pending_move = None
             self._command("move", target, platform, now, est)
         ctl = self.controller
-        if ctl is None and self._link_state == "ready" and self.link.info is not None:
+        if ctl is None and self._link_state == "ready" and self.link is not None and self.link.info is not None:
             ctl = self._controller()
         error = math.nan
         if ctl is not None and est is not None and self._link_state == "ready":
@@ -386,7 +431,7 @@ class LocalSource(Source):
                 status = ctl.update(now, est)
                 error = status.error_m
                 if status.done:
-                    self.guard.disarm()
+                    self._guarded().disarm()
                     self._mode, self._reason = status.mode, status.reason
                     if self.health.mark_frozen(status.suspect):
                         log.warning("sensors marked frozen: IMU %s, TOF %s", self.health.imu_frozen,
@@ -408,6 +453,7 @@ class LocalSource(Source):
             self._snap = snap
 
     def _command(self, verb, target, platform, now, est) -> None:
+        guard = self._guarded()
         if verb == "move":
             self._target = (platform, target)
             if self._link_state != "ready":
@@ -420,21 +466,21 @@ class LocalSource(Source):
                 self._mode, self._reason = "failed", "not ready: sensors invalid"
                 return
             ctl = self._controller()
-            self.guard.arm()
+            guard.arm()
             res = ctl.start(target, platform, now, est)
             if res.ok:
                 self._mode, self._reason = "moving", res.reason
                 log.info("moving %s to %s mm", _where(platform), np.round(target * 1e3, 1).tolist())
             else:
-                self.guard.disarm()
+                guard.disarm()
                 self._mode, self._reason = "failed", res.reason
                 log.warning("move refused: %s", res.reason)
         elif verb == "stop":
-            self.guard.disarm()
+            guard.disarm()
             if self.controller is not None:
                 self.controller.stop("stopped")
             else:
-                self.guard.halt("stop")
+                guard.halt("stop")
             if self._mode == "moving":
                 self._mode, self._reason = "stopped", "stopped"
         elif verb == "estop":
@@ -456,17 +502,19 @@ class LocalSource(Source):
         from ..protocol import Fault
 
         M = self.robot.n_modules
-        tof = roll = pitch = None
+        tof: np.ndarray | None = None
+        roll: np.ndarray | None = None
+        pitch: np.ndarray | None = None
         t_max = -math.inf
         while self._inbox:
             s = self._inbox.popleft()
             if isinstance(s, StatusSample):
                 N = self.robot.n_actuators
                 self._valves = (s.valves + "-" * N)[:N]
-                self._faults = [f.name for f in Fault if int(s.faults) & f]
+                self._faults = [str(f.name) for f in Fault if int(s.faults) & f]
                 if int(s.faults) & Fault.ESTOP and s.host_t_s > self._reset_t:
                     self._estopped = True  # also the robot's own e-stop input
-                    self.guard.mark_estopped()
+                    self._guarded().mark_estopped()
                 continue
             if self._t_offset is None:
                 self._t_offset = s.host_t_s - s.t_s  # firmware clock -> host monotonic
@@ -478,11 +526,12 @@ class LocalSource(Source):
                 self._events.append(SensorEvent("imu", s.module, s.ok, s.host_t_s,
                                                 roll_rad=s.roll_rad, pitch_rad=s.pitch_rad))
                 if self.health.on_imu(i, s.ok, s.roll_rad, s.pitch_rad, s.host_t_s):
-                    if roll is None:
+                    if roll is None or pitch is None:
                         roll, pitch = np.full(M, np.nan), np.full(M, np.nan)
                     roll[i], pitch[i] = s.roll_rad, s.pitch_rad
             elif isinstance(s, TofSample):
-                d = s.distance_m if self.health.on_tof(i, s.ok, s.distance_m, s.host_t_s) else math.nan
+                usable = self.health.on_tof(i, s.ok, s.distance_m, s.host_t_s)
+                d = s.distance_m if usable and s.distance_m is not None else math.nan
                 self._events.append(SensorEvent("tof", s.module, s.ok, s.host_t_s, distance_m=d))
                 if math.isfinite(d):
                     if tof is None:
@@ -515,6 +564,13 @@ def parse_server_url(url: str, token: str | None = None) -> tuple[str, str]:
     Accepts ``http://127.0.0.1:8080/?token=T`` (the printed URL), ``ws://host:port/ws``,
     ``host:port``; an explicit ``token`` wins over the URL's.
 
+    Parameters
+    ----------
+    url : str
+        the server's address, in any of those forms.
+    token : str, optional
+        access token (default: the URL's ``?token=``).
+
     Raises
     ------
     ValueError
@@ -528,7 +584,7 @@ def parse_server_url(url: str, token: str | None = None) -> tuple[str, str]:
     if scheme is None:
         raise ValueError(f"--server {url!r}: scheme must be http, https, ws or wss")
     q = urllib.parse.parse_qs(parts.query)
-    tok = token or (q.get("token") or [None])[0]
+    tok = token or (q.get("token") or [""])[0]
     if not tok:
         raise ValueError(f"--server {url!r}: no token (give --token T, or the URL with ?token=)")
     path = parts.path if parts.path.endswith("/ws") else parts.path.rstrip("/") + "/ws"
@@ -600,6 +656,11 @@ class ServerSource(Source):
         Client name shown to the server's other clients.
     heartbeat_s : float [s]
         Operator heartbeat period (100-200 ms as the API asks).
+
+    Attributes
+    ----------
+    robot : Robot
+        The server's robot description: set when it comes (:meth:`start` waits for it).
     """
 
     def __init__(self, url: str, token: str | None = None, *, tolerance_m: float = 3e-3,
@@ -608,8 +669,7 @@ class ServerSource(Source):
         self.tolerance_m = float(tolerance_m)
         self.name = name
         self.heartbeat_s = float(heartbeat_s)
-        self.robot: Robot | None = None
-        self._robot_ev = threading.Event()
+        self._robot_ev = threading.Event()  # set with self.robot
         self._lock = threading.Lock()
         self._snap = Snapshot(time.monotonic())
         self._events: collections.deque = collections.deque(maxlen=4096)
@@ -623,7 +683,13 @@ class ServerSource(Source):
         self._threads: list[threading.Thread] = []
 
     def start(self, timeout_s: float = 10.0) -> "ServerSource":
-        """Connect as a viewer and wait for the robot description (raises if none comes)."""
+        """Connect as a viewer and wait for the robot description (raises if none comes).
+
+        Parameters
+        ----------
+        timeout_s : float [s]
+            longest wait for the robot description.
+        """
         self._viewer = _Connection(self.url, self.token, "viewer", self._on_message, self.name)
         for target, name in ((self._keep_viewer, "ws-viewer-keeper"), (self._heartbeat, "ws-heartbeat")):
             t = threading.Thread(target=target, name=name, daemon=True)
@@ -733,7 +799,7 @@ class ServerSource(Source):
             self.robot = robot
             self._last_sensors = None
             self._robot_ev.set()
-        elif kind == "state" and self.robot is not None:
+        elif kind == "state" and self._robot_ev.is_set():
             self._on_state(msg)
         elif kind == "event":
             log.info("server: %s", msg.get("message") or msg.get("event"))

@@ -28,6 +28,7 @@ class TelemetryQueue:
     Parameters
     ----------
     maxlen : int
+        capacity, >= 1.
     """
 
     def __init__(self, maxlen: int = 1024) -> None:
@@ -38,7 +39,13 @@ class TelemetryQueue:
         self.dropped = 0
 
     def put(self, item: object) -> bool:
-        """Append; return False when the oldest item had to be dropped."""
+        """Append; return False when the oldest item had to be dropped.
+
+        Parameters
+        ----------
+        item : object
+            a sample.
+        """
         with self._cv:
             full = len(self._q) == self._q.maxlen
             if full:
@@ -48,7 +55,13 @@ class TelemetryQueue:
             return not full
 
     def get(self, timeout_s: float | None = 0.0):
-        """Oldest item, waiting up to ``timeout_s`` [s] (None: forever); None when empty."""
+        """Oldest item, waiting up to ``timeout_s`` for one; None when empty.
+
+        Parameters
+        ----------
+        timeout_s : float or None [s]
+            longest wait (0: none; None: forever).
+        """
         with self._cv:
             if not self._q and timeout_s != 0.0:
                 self._cv.wait_for(lambda: bool(self._q), timeout=timeout_s)
@@ -67,7 +80,15 @@ class TelemetryQueue:
 
 
 def session_attribute(name: str, doc: str = "") -> property:
-    """A read-only property of a driver that reads its session's ``name``."""
+    """A read-only property of a driver that reads its session's ``name``.
+
+    Parameters
+    ----------
+    name : str
+        the :class:`~softtwin.serial.host.HostSession` attribute.
+    doc : str
+        the property's docstring (default "The session's <name>.").
+    """
     return property(lambda self: getattr(self.session, name), doc=doc or f"The session's {name}.")
 
 
@@ -99,23 +120,61 @@ class DeviceCommands:
 
     def vent(self, module: int, actuator: int, duration_s: float,
              timeout_s: float | None = None) -> CommandResult:
-        """Open the vent valve of one actuator for ``duration_s`` [s] (see :meth:`inflate`)."""
+        """Open the vent valve of one actuator for ``duration_s`` (see :meth:`inflate`).
+
+        Parameters
+        ----------
+        module : int
+            1-based module index.
+        actuator : int
+            0-based actuator index within the module.
+        duration_s : float [s]
+            Pulse length, rounded to the nearest ms; 0.001 .. ``info.pulse_max_s``.
+        timeout_s : float [s], optional
+            Wait for the answer (default ``command_timeout_s``).
+        """
         return self._command("VNT", (module, actuator, duration_s), timeout_s)
 
     def close_all(self, timeout_s: float | None = None) -> CommandResult:
-        """Close every valve now (hold the air): ``CLOSE``."""
+        """Close every valve now (hold the air): ``CLOSE``.
+
+        Parameters
+        ----------
+        timeout_s : float [s], optional
+            Wait for the answer (default ``command_timeout_s``).
+        """
         return self._command("CLOSE", (), timeout_s)
 
     def estop(self, timeout_s: float | None = None) -> CommandResult:
-        """Emergency stop: vent everything for pulse_max and latch fault ESTOP: ``ESTOP``."""
+        """Emergency stop: vent everything for pulse_max and latch fault ESTOP: ``ESTOP``.
+
+        Parameters
+        ----------
+        timeout_s : float [s], optional
+            Wait for the answer (default ``command_timeout_s``).
+        """
         return self._command("ESTOP", (), timeout_s)
 
     def reset_faults(self, timeout_s: float | None = None) -> CommandResult:
-        """Clear latched faults whose cause is gone: ``RESET``."""
+        """Clear latched faults whose cause is gone: ``RESET``.
+
+        Parameters
+        ----------
+        timeout_s : float [s], optional
+            Wait for the answer (default ``command_timeout_s``).
+        """
         return self._command("RESET", (), timeout_s)
 
     def set_rate(self, hz: int, timeout_s: float | None = None) -> CommandResult:
-        """Telemetry rate of STA and IMU frames [Hz], 1..100: ``RATE`` (else ``RANGE``)."""
+        """Set the telemetry rate of STA and IMU frames: ``RATE``.
+
+        Parameters
+        ----------
+        hz : int [Hz]
+            1..100 (else refused locally, reason ``RANGE``).
+        timeout_s : float [s], optional
+            Wait for the answer (default ``command_timeout_s``).
+        """
         return self._command("RATE", (hz,), timeout_s)
 
     def _command(self, verb: str, args: tuple, timeout_s: float | None) -> CommandResult:

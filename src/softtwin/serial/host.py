@@ -84,7 +84,13 @@ class TimeUnwrapper:
         self._last_raw = None
 
     def unwrap_s(self, t_ms: int) -> float:
-        """Unwrapped time [s] of a raw ``t_ms`` (0..2**32-1)."""
+        """Unwrapped time [s] of a raw firmware time.
+
+        Parameters
+        ----------
+        t_ms : int [ms]
+            the wire's ``t_ms``, 0..2**32-1.
+        """
         if self._last_raw is None:
             self._last_raw, self._last_ms = t_ms, t_ms
             return t_ms / 1000.0
@@ -99,11 +105,17 @@ class TimeUnwrapper:
 class PendingCommand:
     """Handle of one command given to :meth:`HostSession.command`.
 
-    Attributes
+    Parameters
     ----------
     verb : str
+        The command (``INF``, ``VNT``, ``CLOSE``, ``ESTOP``, ``RESET``, ``RATE``); kept as the
+        attribute ``verb``.
     args : tuple
-        Wire arguments: ``(module, actuator, ms)`` for INF/VNT, ``(hz,)`` for RATE, ``()``.
+        Wire arguments: ``(module, actuator, ms)`` for INF/VNT, ``(hz,)`` for RATE, ``()``;
+        kept as the attribute ``args``.
+
+    Attributes
+    ----------
     seq : int or None
         Seq of the frame sent; None when it was refused locally (nothing sent).
     sent_s, deadline_s : float [s]
@@ -248,10 +260,17 @@ class HostSession:
         return events
 
     def receive_bytes(self, data: bytes, now_s: float) -> list[Event]:
-        """Bytes from the firmware arrived at ``now_s`` [s]: decode, apply, report.
+        """Bytes from the firmware arrived at ``now_s``: decode, apply, report.
 
         Lines that fail framing count as ``frames_corrupt``, frames that are no valid firmware
         frame as ``frames_invalid``; neither changes anything else.
+
+        Parameters
+        ----------
+        data : bytes
+            what was read, any cut (partial lines are kept for the next call).
+        now_s : float [s]
+            session time of arrival.
 
         Returns
         -------
@@ -284,9 +303,14 @@ class HostSession:
         return events
 
     def tick(self, now_s: float) -> list[Event]:
-        """Let time pass to ``now_s`` [s]: time-outs, handshake retries, silence, heartbeats.
+        """Let time pass to ``now_s``: time-outs, handshake retries, silence, heartbeats.
 
         Heartbeats (and HELLO retries) are queued: take them with :meth:`data_to_send`.
+
+        Parameters
+        ----------
+        now_s : float [s]
+            session time.
         """
         events: list[Event] = []
         if self.state == CLOSED:
@@ -371,14 +395,28 @@ class HostSession:
         return out
 
     def lose(self, reason: str, now_s: float) -> list[Event]:
-        """The driver lost the line (unplugged, I/O error): fail pending commands, ``lost``."""
+        """The driver lost the line (unplugged, I/O error): fail pending commands, ``lost``.
+
+        Parameters
+        ----------
+        reason : str
+            why, for the operator.
+        now_s : float [s]
+            session time.
+        """
         events: list[Event] = []
         if self.state != CLOSED:
             self._lose(reason, now_s, events)
         return events
 
     def close(self, now_s: float) -> list[Event]:
-        """End the session for good: pending commands fail with ``"closed"``."""
+        """End the session for good: pending commands fail with ``"closed"``.
+
+        Parameters
+        ----------
+        now_s : float [s]
+            session time.
+        """
         if self.state == CLOSED:
             return []
         events: list[Event] = []

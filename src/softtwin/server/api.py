@@ -55,26 +55,53 @@ class EventKind(StrEnum):
 
 
 def rounded(values, digits: int = 3) -> list:
-    """Rounded Python floats (None for NaN) of an array in mm (or any unit)."""
+    """Rounded Python floats (None for NaN) of an array in mm (or any unit).
+
+    Parameters
+    ----------
+    values : array_like (k,)
+        the numbers, in the unit the message gives (mm, deg, ...).
+    digits : int
+        decimals kept.
+    """
     return [round(v, digits) if math.isfinite(v) else None for v in np.asarray(values, float).tolist()]
 
 
 def printable(text: str) -> str:
-    """``text`` with every non-printable character escaped (``\\n``, ``\\x1b``): a name a
-    client chose cannot forge a log line or a terminal escape."""
+    """``text`` with every non-printable character escaped (``\\n``, ``\\x1b``).
+
+    A name a client chose cannot forge a log line or a terminal escape.
+
+    Parameters
+    ----------
+    text : str
+        e.g. a client's name.
+    """
     if text.isprintable():
         return text
     return "".join(ch if ch.isprintable() else ascii(ch)[1:-1] for ch in text)
 
 
 def dumps(msg: dict) -> str:
-    """A message as compact JSON text; never a NaN or Infinity literal (non-finite -> null)."""
+    """A message as compact JSON text; never a NaN or Infinity literal (non-finite -> null).
+
+    Parameters
+    ----------
+    msg : dict
+        the message (numpy arrays and scalars allowed).
+    """
     return orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY).decode()
 
 
-_FAULT_NAMES = [(f, f.name) for f in Fault]
+_FAULT_NAMES = [(f, str(f.name)) for f in Fault]
 
 
 def fault_names(flags: int) -> list[str]:
-    """The firmware's fault bits by name."""
+    """The firmware's fault bits by name.
+
+    Parameters
+    ----------
+    flags : int
+        :class:`~softtwin.protocol.Fault` bit mask (``STA`` faults).
+    """
     return [name for f, name in _FAULT_NAMES if flags & f]

@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
-from websockets.asyncio.server import ServerConnection, serve
+from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Response
@@ -106,7 +106,9 @@ class AuthThrottle:
     Parameters
     ----------
     free : float
+        failures allowed without delay.
     base_s, max_s, tau_s : float [s]
+        first delay, longest delay, decay time constant of the score.
     """
 
     def __init__(self, free: float = 5.0, base_s: float = 0.05, max_s: float = 2.0,
@@ -116,30 +118,65 @@ class AuthThrottle:
         self._locks: dict[str, asyncio.Lock] = {}
 
     def score(self, peer: str, now: float | None = None) -> float:
+        """The peer's failure score now (decayed).
+
+        Parameters
+        ----------
+        peer : str
+            the peer's IP address.
+        now : float [s], optional
+            ``time.monotonic()`` (default: now).
+        """
         now = time.monotonic() if now is None else now
         v, t = self._score.get(peer, (0.0, now))
         return v * math.exp(-(now - t) / self.tau_s)
 
     def delay_s(self, peer: str) -> float:
-        """How long a hello from ``peer`` waits now [s]."""
+        """How long a hello from ``peer`` waits now [s].
+
+        Parameters
+        ----------
+        peer : str
+            the peer's IP address.
+        """
         k = self.score(peer)
         if k < self.free:
             return 0.0
         return min(self.max_s, self.base_s * 2.0 ** (k - self.free))
 
     def lock(self, peer: str) -> asyncio.Lock:
-        """One hello of a penalised peer at a time."""
+        """One hello of a penalised peer at a time: the peer's lock.
+
+        Parameters
+        ----------
+        peer : str
+            the peer's IP address.
+        """
         if len(self._locks) > 4096:
             self._locks = {p: lk for p, lk in self._locks.items() if lk.locked()}
         return self._locks.setdefault(peer, asyncio.Lock())
 
     def failed(self, peer: str) -> None:
+        """A hello from ``peer`` had a wrong token: its score goes up by 1.
+
+        Parameters
+        ----------
+        peer : str
+            the peer's IP address.
+        """
         now = time.monotonic()
         if len(self._score) > 4096:  # forget the peers that have calmed down
             self._score = {p: (self.score(p, now), now) for p in self._score if self.score(p, now) >= 1.0}
         self._score[peer] = (self.score(peer, now) + 1.0, now)
 
     def succeeded(self, peer: str) -> None:
+        """A hello from ``peer`` had the right token: its score is forgotten.
+
+        Parameters
+        ----------
+        peer : str
+            the peer's IP address.
+        """
         self._score.pop(peer, None)
 
 
@@ -191,7 +228,7 @@ class WebApp:
         self.ssl_context = ssl_context
         self.root = (root or web_root()).resolve()
         self.scheme = "https" if ssl_context is not None else "http"
-        self.server = None
+        self.server: Server | None = None
         self.refused_origin = 0
         self.refused_auth = 0
         self.refused_host = 0
@@ -249,7 +286,13 @@ class WebApp:
         return _norm_netloc(u.netloc, u.scheme) == _norm_netloc(host_header, self.scheme)
 
     def host_names(self, local_ip: str | None) -> set[str]:
-        """The names a ``Host`` header may give for a connection to ``local_ip``."""
+        """The names a ``Host`` header may give for a connection to ``local_ip``.
+
+        Parameters
+        ----------
+        local_ip : str or None
+            the address the connection came in on (None: unknown).
+        """
         names = {h.lower() for h in self.service.config.allowed_hosts}
         for origin in self.service.config.allowed_origins:  # a dev server proxying to us
             host = urlsplit(origin).hostname

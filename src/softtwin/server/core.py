@@ -41,7 +41,7 @@ from .. import __version__
 from .. import kinematics as kin
 from ..estimation.health import SETTLE_AFTER_VENT_S, SensorHealth
 from ..link import CLOSED, CONNECTING, READY, ImuSample, StatusSample, TofSample
-from ..observers import OBSERVERS, make_observer
+from ..observers import OBSERVERS, Estimate, make_observer
 from ..protocol import Fault
 from ..robot import Robot, RobotError, check_within_envelope, firmware_mismatch, robot_from_dict
 from .api import EventKind, LinkApi, Mode, dumps, fault_names, printable, rounded
@@ -133,11 +133,11 @@ class RobotService:
                      self.config.tare_s)
         self._workspace = self._compute_workspace()
         # link
-        self.link = None
+        self.link: Any = None  # SerialLink, VirtualDevice, LegacyLink: duck-typed
         self.guard: GuardedDevice | None = None
         self.link_state = CONNECTING
         self._ever_ready = False
-        self.controller = None
+        self.controller: Any = None  # what controller_factory makes
         self.robot_mismatch: str | None = None
         if link is not None:
             self.attach_link(link)
@@ -154,7 +154,7 @@ class RobotService:
         self.valves = "-" * robot.n_actuators
         self.fw_faults = 0
         self.fills_s: tuple | None = None
-        self.estimate = None
+        self.estimate: Estimate | None = None
         self.valid = False
         self._was_valid = False
         self._last_telemetry_t = -math.inf
@@ -186,7 +186,8 @@ class RobotService:
         self._credit_t = time.monotonic()
         self._force_push = False
         self._oldest_unsent = math.inf
-        self._pend_roll = self._pend_pitch = None  # IMU angles of the cycle not yet complete
+        self._pend_roll: np.ndarray | None = None  # IMU angles of the cycle not yet complete
+        self._pend_pitch: np.ndarray | None = None
         self._pend_t = -math.inf
         self._pend_since: float | None = None
         self._fed = False  # TOF readings fed since the last estimate
@@ -207,10 +208,34 @@ class RobotService:
 
     # ================================================================== lifecycle
     def attach_link(self, link: Any) -> None:
-        """Use ``link`` (its callbacks must point at :meth:`on_telemetry` / :meth:`on_link_state`)."""
+        """Drive the robot through a link.
+
+        Parameters
+        ----------
+        link : SerialLink, VirtualDevice or LegacyLink
+            its callbacks must point at :meth:`on_telemetry` / :meth:`on_link_state`.
+        """
         self.link = link
         self.guard = GuardedDevice(link, on_command=self._on_command)
         self.controller = self.controller_factory(self.robot, self.guard, getattr(link, "info", None))
+
+    def _guarded(self) -> GuardedDevice:
+        """The link's guard: every path to a command runs after :meth:`attach_link`."""
+        if self.guard is None:
+            raise RuntimeError("RobotService: no link attached")
+        return self.guard
+
+    def _running_loop(self) -> asyncio.AbstractEventLoop:
+        """The event loop of :meth:`start`: callbacks and requests come after it."""
+        if self.loop is None:
+            raise RuntimeError("RobotService: not started")
+        return self.loop
+
+    def _command_lock(self) -> asyncio.Lock:
+        """The lock that serialises move and reset requests (made by :meth:`start`)."""
+        if self._cmd_lock is None:
+            raise RuntimeError("RobotService: not started")
+        return self._cmd_lock
 
     def now_s(self) -> float:
         """Server time [s]: monotonic, since the server started."""
@@ -285,8 +310,16 @@ class RobotService:
 
     # ================================================================== link callbacks (threads)
     def on_telemetry(self, sample) -> None:
-        """Link reader thread: queue a sample, wake the loop once per burst (the frames of a
-        cycle are taken in as they come, so that the cycle's last frame finds little to do)."""
+        """Link reader thread: queue a sample, wake the loop once per burst.
+
+        The frames of a cycle are taken in as they come, so that the cycle's last frame finds
+        little to do.
+
+        Parameters
+        ----------
+        sample : TofSample, ImuSample or StatusSample
+            the link's telemetry.
+        """
         self._inbox.append(sample)
         if not self._wake_pending and self.loop is not None:
             self._wake_pending = True
@@ -296,7 +329,13 @@ class RobotService:
                 pass
 
     def on_link_state(self, state: str) -> None:
-        """Link threads: a state change, handled on the loop."""
+        """Link threads: a state change, handled on the loop.
+
+        Parameters
+        ----------
+        state : str
+            ``connecting``, ``ready``, ``lost`` or ``closed``.
+        """
         if self.loop is not None:
             try:
                 self.loop.call_soon_threadsafe(self._on_link_state, state)
@@ -342,7 +381,7 @@ class RobotService:
                 info = self.link.info
                 self._record_event("link_ready", f"serial link ready: firmware {getattr(info, 'fw_version', '?')}")
         elif prev == READY and state != CLOSED and not self._closing:
-            self.guard.disarm()
+            self._guarded().disarm()
             self.valid = self._was_valid = False
             if self.move is not None:
                 self._aborted_by_link = True
@@ -397,7 +436,7 @@ class RobotService:
                 if i == M - 1:
                     cycle_end = True  # the firmware sends STA, then IMU 1..M: a cycle is complete
                 if s_.on_imu(i, s.ok, s.roll_rad, s.pitch_rad, s.host_t_s):
-                    if roll is None:
+                    if roll is None or pitch is None:
                         roll = np.full(M, np.nan)
                         pitch = np.full(M, np.nan)
                     elif math.isfinite(roll[i]):  # a second reading before its cycle ended: feed the first
@@ -440,7 +479,8 @@ class RobotService:
         pending = roll is not None or self._fed
         if pending and self._pend_since is None:
             self._pend_since = now
-        if pending and (cycle_end or now - self._pend_since > self.PENDING_MAX_S):
+        since = self._pend_since if self._pend_since is not None else now
+        if pending and (cycle_end or now - since > self.PENDING_MAX_S):
             # one estimate per telemetry cycle (its frames may come in several reads)
             self._pend_roll = self._pend_pitch = None
             self._pend_t, self._pend_since = -math.inf, None
@@ -533,8 +573,9 @@ class RobotService:
             if self.move is not None:
                 self._end_move(Mode.ESTOP, EventKind.ESTOP, "emergency stop (robot): move aborted", close=False,
                                event=False)
-            self.guard.disarm()
-            self.guard.mark_estopped()
+            guard = self._guarded()
+            guard.disarm()
+            guard.mark_estopped()
             self.mode = Mode.ESTOP
             self._event(EventKind.ESTOP, "emergency stop latched by the robot (e-stop input or firmware)",
                         {"source": "firmware"})
@@ -623,11 +664,12 @@ class RobotService:
             faults.append("ESTOP")
         if self.robot_mismatch:
             faults.append("ROBOT_MISMATCH")
-        target = self.target.preview if self.target is not None else None
+        tgt = self.target
+        target = tgt.preview if tgt is not None else None
         error = None
-        if target is not None and valid and est is not None:
-            k = M if self.target.platform is None else self.target.platform - 1
-            error = round(float(np.linalg.norm(est.pose.platform(k) - self.target.position)) * 1e3, 2)
+        if tgt is not None and target is not None and valid and est is not None:
+            k = M if tgt.platform is None else tgt.platform - 1
+            error = round(float(np.linalg.norm(est.pose.platform(k) - tgt.position)) * 1e3, 2)
         self.seq += 1
         return {
             "type": "state", "seq": self.seq, "t_s": round(self.now_s(), 4),
@@ -760,13 +802,27 @@ class RobotService:
 
     # ================================================================== clients
     def check_token(self, token: Any) -> bool:
-        """Constant-time comparison with the server's token."""
+        """Constant-time comparison with the server's token.
+
+        Parameters
+        ----------
+        token : Any
+            what the client sent (anything but a str is refused).
+        """
         if not isinstance(token, str):
             return False
         return hmac.compare_digest(token.encode("utf-8"), self.config.token.encode("utf-8"))
 
     def add_client(self, ws: Any, hello: dict) -> Client:
-        """Register an authenticated client; queue welcome, robot and lease_state."""
+        """Register an authenticated client; queue welcome, robot and lease_state.
+
+        Parameters
+        ----------
+        ws : websockets.asyncio.server.ServerConnection
+            its connection.
+        hello : dict
+            its validated ``hello`` message (``role``, ``client``).
+        """
         session = new_session_id()
         while session in self.clients:
             session = new_session_id()
@@ -800,7 +856,13 @@ class RobotService:
         return c
 
     def remove_client(self, c: Client) -> None:
-        """A client left (closed, dropped, refused)."""
+        """A client left (closed, dropped, refused).
+
+        Parameters
+        ----------
+        c : Client
+            the client.
+        """
         c.close_sender()
         if self.clients.pop(c.session, None) is None:
             return
@@ -867,6 +929,13 @@ class RobotService:
     # ================================================================== messages
     def handle_text(self, c: Client, text: str | bytes) -> str | None:
         """Handle one message of an authenticated client.
+
+        Parameters
+        ----------
+        c : Client
+            the client.
+        text : str or bytes
+            the message, JSON text.
 
         Returns
         -------
@@ -1032,12 +1101,13 @@ class RobotService:
         # the preview of a previous target is not this one's (it comes when the IK is done);
         # the same target again (a slider's press and release) keeps it: no flicker
         same = prev is not None and prev.platform == platform and np.array_equal(prev.position, pos)
-        self.target = _Target(platform, pos, self._target_rev, prev.preview if same else None)
+        self.target = _Target(platform, pos, self._target_rev, prev.preview if prev is not None and same else None)
         self._schedule_ik()
         return self.target
 
     def _schedule_ik(self) -> None:
-        if self._ik_busy or self.target is None or self.loop is None:
+        loop = self.loop
+        if self._ik_busy or self.target is None or loop is None:
             return
         tgt = self.target
         self._ik_busy = True
@@ -1045,7 +1115,7 @@ class RobotService:
         initial = est.pose.lengths if est is not None and np.all(np.isfinite(est.pose.lengths)) else None
         geo = self.geo
         fut = self._compute_pool.submit(_ik_preview, geo, tgt.position, tgt.platform, initial)
-        fut.add_done_callback(lambda f: self.loop.call_soon_threadsafe(self._ik_done, tgt, geo, f))
+        fut.add_done_callback(lambda f: loop.call_soon_threadsafe(self._ik_done, tgt, geo, f))
 
     def _ik_done(self, tgt: _Target, geo, fut) -> None:
         self._ik_busy = False
@@ -1061,7 +1131,7 @@ class RobotService:
 
     # --- move -------------------------------------------------------------------------------
     async def _move_request(self, c: Client, msg: dict, mine: int) -> None:
-        async with self._cmd_lock:
+        async with self._command_lock():
             wait = self._settle_until - time.monotonic()
             if wait > 0 and mine == self._move_req:
                 await asyncio.sleep(wait)
@@ -1075,7 +1145,7 @@ class RobotService:
                 self._error(c, e.code, e.message, "move")
             except Exception as exc:  # a bug: the move does not start, the client hears why
                 log.exception("starting a move")
-                if self.move is None:
+                if self.move is None and self.guard is not None:
                     self.guard.disarm()
                 self._error(c, "not_ready", f"move: internal error: {exc}", "move")
 
@@ -1104,15 +1174,16 @@ class RobotService:
         self._move_gen += 1
         gen = self._move_gen
         est = self._estimate_for_control()
-        self.guard.arm()
+        guard = self._guarded()
+        guard.arm()
         self.watchdog.armed = True
         self._starting = gen
         try:
-            res = await self.loop.run_in_executor(
+            res = await self._running_loop().run_in_executor(
                 self._control_pool, self._start_job, gen, tgt.position.copy(), tgt.platform, tol_m, est)
         except Exception as exc:
             log.exception("move start failed")
-            self.guard.disarm()
+            guard.disarm()
             raise MessageError("not_ready", f"move: {exc}", "move") from None
         finally:
             self._starting = None
@@ -1120,16 +1191,16 @@ class RobotService:
             # stopped, or its operator gone, while starting: make sure it is really stopped
             # (no other move can have started meanwhile: they wait for the command lock)
             if self.move is None:
-                self.guard.disarm()
+                guard.disarm()
                 self.watchdog.armed = False
                 if self.link_state == READY:
-                    self._safety_pool.submit(self.guard.halt, "move cancelled while it started")
+                    self._safety_pool.submit(guard.halt, "move cancelled while it started")
             self._control_pool.submit(self._stop_job, "stopped", self.controller)
             if gen == self._move_gen:
                 self._move_gen += 1
             return
         if not res.ok:
-            self.guard.disarm()
+            guard.disarm()
             self.watchdog.armed = self.move is not None
             reason = res.reason or "refused"
             if res.ik is not None and reason.startswith("unreachable"):
@@ -1182,7 +1253,7 @@ class RobotService:
         est = self._estimate_for_control()
         fills = self.fills_s
         fut = self._control_pool.submit(self._control_job, gen, est, fills)
-        loop = self.loop
+        loop = self._running_loop()
         fut.add_done_callback(lambda f: loop.call_soon_threadsafe(self._control_done, gen, f))
 
     def _control_job(self, gen, est, fills):
@@ -1215,6 +1286,7 @@ class RobotService:
         data = {"error_mm": round(st.error_m * 1e3, 2) if math.isfinite(st.error_m) else None,
                 "time_s": round(st.elapsed_s, 2), "pulses": st.pulses}
         if st.mode == "reached":
+            assert self.move is not None  # statuses are handled only while their move runs
             tol = self.move.tolerance_m * 1e3
             self._end_move(Mode.IDLE, EventKind.REACHED, f"reached within {tol:g} mm in {st.elapsed_s:.1f} s",
                            close=False, data=data, halt=False)
@@ -1274,7 +1346,7 @@ class RobotService:
         last = owner.last_rx
         left = last + self.config.heartbeat_timeout_s - now
         if left > 0:
-            self._hb_timer = self.loop.call_later(left, self._heartbeat_check)
+            self._hb_timer = self._running_loop().call_later(left, self._heartbeat_check)
             return
         silent_ms = (now - last) * 1e3 if math.isfinite(last) else None
         self._end_move(Mode.STOPPED, EventKind.OPERATOR_LOST,
@@ -1308,7 +1380,13 @@ class RobotService:
             self._safety_pool.submit(self.guard.halt, "its operator left while the move started")
 
     def stop(self, c: Client | None = None) -> None:
-        """Stop the move (or just close every valve): mode stopped."""
+        """Stop the move (or just close every valve): mode stopped.
+
+        Parameters
+        ----------
+        c : Client, optional
+            the client asking (unused: the caller checked its right to).
+        """
         self._cancel_pending_moves()
         if self.move is not None:
             self._end_move(Mode.STOPPED, EventKind.STOPPED, "stopped by the operator: valves closed")
@@ -1324,7 +1402,13 @@ class RobotService:
     ESTOP_ECHO_S = 1.0
 
     def estop(self, c: Client | None = None) -> None:
-        """Emergency stop from any client: ESTOP to the firmware now, mode estop until reset."""
+        """Emergency stop from any client: ESTOP to the firmware now, mode estop until reset.
+
+        Parameters
+        ----------
+        c : Client, optional
+            the client asking, for the log (None: the server).
+        """
         t_rx = time.monotonic()
         who = f"{c.session} ({c.name})" if c is not None else "server"
         if self.estop_latched and self.move is None and self._starting is None:
@@ -1348,7 +1432,7 @@ class RobotService:
         """ESTOP to the firmware on the safety thread (never two queued)."""
         self._estop_busy = True
         self._estop_sent_t = t_rx
-        fut = self._safety_pool.submit(self.guard.estop)
+        fut = self._safety_pool.submit(self._guarded().estop)
         fut.add_done_callback(lambda f: self._estop_sent(f, t_rx, repeat))
 
     def _estop_again(self, who: str, t_rx: float) -> None:
@@ -1381,11 +1465,12 @@ class RobotService:
                       r.reason, r.detail)
 
     async def _reset_request(self, c: Client) -> None:
-        async with self._cmd_lock:
+        async with self._command_lock():
             if self.link_state != READY:
                 self._error(c, "not_ready", f"reset: the serial link is {self.link_api_state}", "reset")
                 return
-            r = await self.loop.run_in_executor(self._safety_pool, self.guard.reset_faults)
+            loop, guard = self._running_loop(), self._guarded()
+            r = await loop.run_in_executor(self._safety_pool, guard.reset_faults)
             if not r.ok:
                 if r.reason == "FAULT":
                     self._error(c, "fault", "reset: refused, the emergency-stop input is still pressed", "reset")
@@ -1399,8 +1484,8 @@ class RobotService:
                 # the e-stop vented every actuator behind the loop's back: the venting ends
                 # here (valves closed), and the next move starts from what the sensors say,
                 # with a loop that has learned nothing from before the e-stop
-                await self.loop.run_in_executor(self._safety_pool, self.guard.halt, "reset after an e-stop")
-                self.controller = self.controller_factory(self.robot, self.guard, getattr(self.link, "info", None))
+                await loop.run_in_executor(self._safety_pool, guard.halt, "reset after an e-stop")
+                self.controller = self.controller_factory(self.robot, guard, getattr(self.link, "info", None))
                 self._settle_until = time.monotonic() + SETTLE_AFTER_VENT_S
             if self.mode in (Mode.ESTOP, Mode.STOPPED):
                 self.mode = Mode.IDLE
@@ -1508,8 +1593,8 @@ def _ik_preview(geo, position_m, platform, initial) -> dict:
 def _default_controller(robot: Robot, device: Any, info: Any):
     from ..control import ClosedLoop
 
-    kw = {"clock": time.monotonic}  # commands stamped when they are really sent
-    if info is not None and getattr(info, "pulse_max_s", 0):
+    kw: dict[str, Any] = {"clock": time.monotonic}  # commands stamped when they are really sent
+    if info is not None and getattr(info, "pulse_max_s", None):
         kw["pulse_max_s"] = info.pulse_max_s
         kw["fill_max_s"] = info.fill_max_s
     return ClosedLoop(robot, device, **kw)

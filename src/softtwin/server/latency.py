@@ -21,6 +21,11 @@ class LatencyLog:
     when the last client's copy is out. So ``latency`` = newest frame read -> state sent to
     every client, ``age`` = oldest new frame read -> the same instant (it includes the time the
     rest of the telemetry cycle took on the wire). Bounded: the newest ``maxlen`` samples.
+
+    Parameters
+    ----------
+    maxlen : int
+        samples kept per series.
     """
 
     def __init__(self, maxlen: int = 100000) -> None:
@@ -39,6 +44,17 @@ class LatencyLog:
         self.wake.clear()
 
     def add_probe(self, probe_t: float, oldest_t: float, n_clients: int) -> None:
+        """Open a sample: a state went to the clients' queues.
+
+        Parameters
+        ----------
+        probe_t : float [s]
+            arrival of the frame that completed the state (its key).
+        oldest_t : float [s]
+            arrival of the oldest frame it carries that no earlier state carried.
+        n_clients : int
+            clients it was queued for (0: no sample).
+        """
         if n_clients > 0:
             self.wake.append(max(0.0, self.t_drain - probe_t))
             self._open[probe_t] = [n_clients, 0.0, oldest_t, self.cpu0]
@@ -47,6 +63,15 @@ class LatencyLog:
                     del self._open[k]
 
     def sent(self, probe_t: float, sent_t: float) -> None:
+        """One client's copy of a state is written to its socket.
+
+        Parameters
+        ----------
+        probe_t : float [s]
+            the sample's key (:meth:`add_probe`).
+        sent_t : float [s]
+            when the copy was written.
+        """
         entry = self._open.get(probe_t)
         if entry is None:
             return
@@ -73,6 +98,11 @@ class LatencyLog:
         (observer, state, JSON, every client's send): the part that does not depend on how
         busy the machine is. ``wake``: from the frame's read to the loop starting on it (the
         thread hand-over).
+
+        Parameters
+        ----------
+        qs : sequence of float
+            percentiles, 0..100.
         """
         return {"latency": self._pct(self.latency, qs), "age": self._pct(self.age, qs),
                 "cpu": self._pct(self.cpu, qs), "wake": self._pct(self.wake, qs)}

@@ -46,17 +46,49 @@ class SessionRecord:
         self._estimates = 0
 
     def write(self, topic: str, obj: dict, t_ns: int | None = None) -> None:
+        """One message on a topic (:meth:`softtwin.recording.Recorder.write`).
+
+        Parameters
+        ----------
+        topic : str
+            one of :data:`softtwin.recording.TOPICS`.
+        obj : dict
+            the message (not modified afterwards).
+        t_ns : int, optional
+            log time [ns] (default: now).
+        """
         if self.recorder is not None:
             self.recorder.write(topic, obj, t_ns)
 
     def event(self, kind: str, message: str, t_s: float, data: dict | None = None) -> None:
+        """A server event (``/events``).
+
+        Parameters
+        ----------
+        kind : str
+            the event's name (as in the WebSocket ``event`` message).
+        message : str
+            for the operator.
+        t_s : float [s]
+            on the observer's time axis.
+        data : dict, optional
+            details.
+        """
         obj: dict = {"kind": str(kind), "message": message, "t_s": t_s}
         if data:
             obj["data"] = data
         self.write("/events", obj)
 
     def samples(self, samples: list, offset: float) -> None:
-        """Raw telemetry samples; ``offset`` maps the firmware's clock to the observer's [s]."""
+        """Raw telemetry samples (``/sensors/*``).
+
+        Parameters
+        ----------
+        samples : list of Sample
+            TOF, IMU and status samples of the link.
+        offset : float [s]
+            maps the firmware's clock to the observer's: ``t_s = sample.t_s + offset``.
+        """
         t0 = self.t0
         for s in samples:
             t_obs = s.t_s + offset
@@ -77,7 +109,25 @@ class SessionRecord:
                     "fw_t_s": s.t_s, "t_s": t_obs, "host_t_s": host, "seq": s.seq})
 
     def observer_input(self, t: float, epoch: int, estimate: bool, M: int, tof, roll, pitch, t_ns: int) -> None:
-        """One observer update's input row (``/observer/input``): arrays (M,) or None [m, rad]."""
+        """One observer update's input row (``/observer/input``).
+
+        Parameters
+        ----------
+        t : float [s]
+            the update's time, observer axis.
+        epoch : int
+            the observer's epoch (counts its resets and replacements).
+        estimate : bool
+            whether the update asked for an estimate.
+        M : int
+            number of modules.
+        tof : ndarray (M,) [m] or None
+            TOF readings (NaN: none from that module).
+        roll, pitch : ndarray (M,) [rad] or None
+            IMU angles.
+        t_ns : int [ns]
+            log time.
+        """
         nan = [None] * M
         self.write("/observer/input", {
             "t_s": t, "epoch": epoch, "estimate": estimate,
@@ -86,8 +136,25 @@ class SessionRecord:
             "pitch_rad": nan if pitch is None else pitch.tolist()}, t_ns)
 
     def estimate(self, est, observer: str, epoch: int, geo, target_m, valves: str) -> None:
-        """An estimate, the twin's truth beside it, and its Foxglove frames (the scene at
-        1 in :data:`SCENE_EVERY`)."""
+        """An estimate, the twin's truth beside it, and its Foxglove frames.
+
+        The scene is recorded for 1 estimate in :data:`SCENE_EVERY`.
+
+        Parameters
+        ----------
+        est : softtwin.observers.Estimate
+            the estimate.
+        observer : str
+            the observer's name.
+        epoch : int
+            the observer's epoch (counts its resets and replacements).
+        geo : softtwin.kinematics.Geometry
+            the robot's geometry (for the scene).
+        target_m : array_like (3,) [m] or None
+            the current target, world frame.
+        valves : str
+            one of ``-IV`` per actuator.
+        """
         if self.recorder is None:
             return
         pose = est.pose
@@ -114,10 +181,24 @@ class SessionRecord:
         self.write("/tip_pose", tip_pose(pose, t_ns), t_ns)
         self._estimates += 1
         if self._estimates % SCENE_EVERY == 1:
-            self.write("/scene", scene_update(geo, pose, t_ns, target_m, valves), t_ns)
+            scene = scene_update(geo, pose, t_ns, target_m, valves)
+            if scene is not None:
+                self.write("/scene", scene, t_ns)
 
     def command(self, verb: str, args: tuple, result, t: float) -> None:
-        """A command the server sent to the robot, with its result (``t`` on ``time.monotonic``)."""
+        """A command the server sent to the robot, with its result (``/commands``).
+
+        Parameters
+        ----------
+        verb : str
+            the wire verb (``INF``, ``VNT``, ``CLOSE``, ...).
+        args : tuple
+            its arguments.
+        result : CommandResult
+            what came of it.
+        t : float [s]
+            when, on ``time.monotonic``.
+        """
         self.write("/commands", {"source": "server", "session": None, "type": verb,
                                  "message": {"args": list(args)}, "ok": bool(result.ok),
                                  "reason": result.reason, "t_s": t - self.t0})

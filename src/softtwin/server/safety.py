@@ -89,6 +89,11 @@ class GuardedDevice:
         """Disarm and close every valve; again once a pulse already on its way has gone out.
 
         After an e-stop nothing is sent: ``CLOSE`` would end the e-stop's venting.
+
+        Parameters
+        ----------
+        reason : str
+            why, for the log.
         """
         self._armed.clear()
         in_flight = self._pulsing
@@ -101,14 +106,48 @@ class GuardedDevice:
         return result
 
     # --- device API (what the closed loop calls) --------------------------------------------
-    def inflate(self, module: int, actuator: int, duration_s: float, timeout_s: float | None = None):
+    def inflate(self, module: int, actuator: int, duration_s: float,
+                timeout_s: float | None = None) -> CommandResult:
+        """The link's ``inflate`` while armed; else refused (reason ``disarmed``), nothing sent.
+
+        Parameters
+        ----------
+        module : int
+            1-based module index.
+        actuator : int
+            0-based actuator index within the module.
+        duration_s : float [s]
+            pulse length.
+        timeout_s : float [s], optional
+            wait for the answer (default: the link's).
+        """
         return self._pulse("INF", self.link.inflate, module, actuator, duration_s, timeout_s)
 
-    def vent(self, module: int, actuator: int, duration_s: float, timeout_s: float | None = None):
+    def vent(self, module: int, actuator: int, duration_s: float,
+             timeout_s: float | None = None) -> CommandResult:
+        """The link's ``vent`` while armed; else refused (reason ``disarmed``), nothing sent.
+
+        Parameters
+        ----------
+        module : int
+            1-based module index.
+        actuator : int
+            0-based actuator index within the module.
+        duration_s : float [s]
+            pulse length.
+        timeout_s : float [s], optional
+            wait for the answer (default: the link's).
+        """
         return self._pulse("VNT", self.link.vent, module, actuator, duration_s, timeout_s)
 
-    def close_all(self, timeout_s: float | None = None):
-        """``CLOSE``, unless an e-stop is venting (then nothing is sent)."""
+    def close_all(self, timeout_s: float | None = None) -> CommandResult:
+        """``CLOSE``, unless an e-stop is venting (then nothing is sent).
+
+        Parameters
+        ----------
+        timeout_s : float [s], optional
+            wait for the answer (default: the link's).
+        """
         with self._close_lock:
             self._closing = True
             try:
@@ -118,10 +157,18 @@ class GuardedDevice:
             finally:
                 self._closing = False
 
-    def estop(self, timeout_s: float | None = None):
-        """``ESTOP`` now; again after a ``CLOSE`` or a pulse that was on its way (a pulse that
-        passed the arm check before may reach the firmware after the first ``ESTOP``: the
-        firmware refuses it, ``NAK FAULT``, and ``ESTOP`` stays the last word either way)."""
+    def estop(self, timeout_s: float | None = None) -> CommandResult:
+        """``ESTOP`` now; again after a ``CLOSE`` or a pulse that was on its way.
+
+        A pulse that passed the arm check before may reach the firmware after the first
+        ``ESTOP``: the firmware refuses it, ``NAK FAULT``, and ``ESTOP`` stays the last word
+        either way.
+
+        Parameters
+        ----------
+        timeout_s : float [s], optional
+            wait for the answer (default: the link's).
+        """
         self._armed.clear()
         self.estopped = True
         self.estop_t = time.monotonic()
@@ -136,7 +183,14 @@ class GuardedDevice:
                 result = self._call("ESTOP", (), self.link.estop, timeout_s)
         return result
 
-    def reset_faults(self, timeout_s: float | None = None):
+    def reset_faults(self, timeout_s: float | None = None) -> CommandResult:
+        """``RESET``: clear latched faults; once it succeeds, :meth:`close_all` sends again.
+
+        Parameters
+        ----------
+        timeout_s : float [s], optional
+            wait for the answer (default: the link's).
+        """
         result = self._call("RESET", (), self.link.reset_faults, timeout_s)
         if result.ok:
             self.estopped = False

@@ -29,7 +29,7 @@ from typing import Any, Callable
 try:
     from websockets.protocol import State as _State
 
-    _OPEN = _State.OPEN
+    _OPEN: object = _State.OPEN
 except ImportError:  # pragma: no cover
     _OPEN = object()
 
@@ -37,7 +37,13 @@ __all__ = ["TokenBucket", "FloodMeter", "Client", "Lease", "new_session_id", "te
 
 
 def text_frame(payload: bytes) -> bytes:
-    """One unfragmented, unmasked WebSocket text frame (RFC 6455 5.2: what a server sends)."""
+    """One unfragmented, unmasked WebSocket text frame (RFC 6455 5.2: what a server sends).
+
+    Parameters
+    ----------
+    payload : bytes
+        the text, UTF-8.
+    """
     n = len(payload)
     if n < 126:
         head = bytes((0x81, n))
@@ -61,7 +67,9 @@ class TokenBucket:
     Parameters
     ----------
     rate_per_s : float [1/s]
-    burst : float
+        tokens added a second.
+    burst : float, optional
+        tokens saved at most (default ``rate_per_s``).
     """
 
     def __init__(self, rate_per_s: float, burst: float | None = None) -> None:
@@ -71,7 +79,13 @@ class TokenBucket:
         self.t = time.monotonic()
 
     def take(self, now: float) -> bool:
-        """Take one token at ``now`` [s]; False when none is left."""
+        """Take one token; False when none is left.
+
+        Parameters
+        ----------
+        now : float [s]
+            ``time.monotonic()``.
+        """
         self.tokens = min(self.burst, self.tokens + (now - self.t) * self.rate)
         self.t = now
         if self.tokens >= 1.0:
@@ -81,7 +95,13 @@ class TokenBucket:
 
 
 class FloodMeter:
-    """Refused messages with exponential decay (time constant ``tau_s``): a flood score."""
+    """Refused messages with exponential decay: a flood score.
+
+    Parameters
+    ----------
+    tau_s : float [s]
+        decay time constant.
+    """
 
     def __init__(self, tau_s: float = 1.0) -> None:
         self.tau = tau_s
@@ -89,7 +109,13 @@ class FloodMeter:
         self.t = time.monotonic()
 
     def add(self, now: float) -> float:
-        """Count one refusal at ``now`` [s]; return the score."""
+        """Count one refusal; return the score.
+
+        Parameters
+        ----------
+        now : float [s]
+            ``time.monotonic()``.
+        """
         import math
 
         self.score = self.score * math.exp(-(now - self.t) / self.tau) + 1.0
@@ -157,12 +183,26 @@ class Client:
     # --- sending ---------------------------------------------------------------------------
     def enqueue(self, text: str, *, is_state: bool = False, probe_t: float | None = None,
                 frame: bytes | None = None) -> bool:
-        """Send one message now if the socket takes it, else queue it; False when the client
-        was dropped (queue overflow).
+        """Send one message now if the socket takes it, else queue it.
 
         A state replaces the newest queued item if that is a state too (latest wins).
-        ``frame`` is ``text`` as a WebSocket frame (:func:`text_frame`), built once for every
-        client of a broadcast.
+
+        Parameters
+        ----------
+        text : str
+            the message, JSON text.
+        is_state : bool
+            it is a ``state`` message.
+        probe_t : float [s], optional
+            arrival of the frame that triggered the state (latency measurement).
+        frame : bytes, optional
+            ``text`` as a WebSocket frame (:func:`text_frame`), built once for every client of
+            a broadcast.
+
+        Returns
+        -------
+        bool
+            False when the client was dropped (queue overflow).
         """
         if self._closed:
             return False
@@ -209,13 +249,25 @@ class Client:
         return True
 
     def stalled(self, now: float) -> bool:
-        """The socket has not taken a message for ``send_timeout_s`` (or the oldest waits that long)."""
+        """The socket has not taken a message for ``send_timeout_s`` (or the oldest waits that long).
+
+        Parameters
+        ----------
+        now : float [s]
+            ``time.monotonic()``.
+        """
         if self.sending_since is not None and now - self.sending_since > self.send_timeout_s:
             return True
         return bool(self._q) and now - self._q[0].queued_t > self.send_timeout_s + 1.0
 
     def drop(self, reason: str) -> None:
-        """Disconnect a client that cannot keep up (abort the transport: no close handshake)."""
+        """Disconnect a client that cannot keep up (abort the transport: no close handshake).
+
+        Parameters
+        ----------
+        reason : str
+            why, for the log and ``dropped_reason``.
+        """
         if self._closed:
             return
         self._closed = True
@@ -256,8 +308,17 @@ class Client:
 
 @dataclass
 class Lease:
-    """The operator lease: the holder's session id (None: free), since when [s, monotonic],
-    and the holder's silence [s] after which another client may take it over."""
+    """The operator lease.
+
+    Attributes
+    ----------
+    holder : str or None
+        the holder's session id (None: free).
+    since : float [s]
+        since when, ``time.monotonic()``.
+    timeout_s : float [s]
+        the holder's silence after which another client may take it over.
+    """
 
     holder: str | None = None
     since: float = 0.0

@@ -31,7 +31,13 @@ log = logging.getLogger("softtwin.sim")
 
 
 def default_sim_baud(robot: Robot) -> int:
-    """115200 (the robot's) while one 50 Hz telemetry cycle fits in it, else 1 Mbaud."""
+    """115200 (the robot's) while one 50 Hz telemetry cycle fits in it, else 1 Mbaud.
+
+    Parameters
+    ----------
+    robot : Robot
+        the robot description (module and actuator counts).
+    """
     cycle_bytes = 40 + 6 * robot.n_actuators + 46 * robot.n_modules  # STA + one IMU per module
     return 115200 if cycle_bytes * 50 * 10 < 0.9 * 115200 else 1_000_000
 
@@ -39,7 +45,13 @@ def default_sim_baud(robot: Robot) -> int:
 def default_sim_tx_buffer(robot: Robot) -> int:
     """The emulated UART's transmit buffer [bytes]: the firmware's 512, or what one telemetry
     cycle needs when that is more (9 modules: STA + 9 IMU + 9 TOF, ~900 bytes; with 512 the
-    firmware drops the last modules' IMU frames every cycle)."""
+    firmware drops the last modules' IMU frames every cycle).
+
+    Parameters
+    ----------
+    robot : Robot
+        the robot description (module and actuator counts).
+    """
     cycle = 64 + 12 * robot.n_actuators + 2 * 48 * robot.n_modules
     return max(512, 256 * -(-(cycle + 56) // 256))
 
@@ -86,7 +98,7 @@ class SimTwin:
                 del self.lines_in[:10000]
             feed(data)
 
-        fw.feed = logged_feed
+        fw.feed = logged_feed  # type: ignore[method-assign]  # wraps this instance's feed on purpose
 
     @property
     def sim(self):
@@ -119,14 +131,38 @@ class SimTwin:
         log.info("sim: cable plugged back")
 
     def reset_board(self, cause: str = "EXT") -> None:
-        """The board reboots (``BOOT``): every state lost, valves closed."""
+        """The board reboots (``BOOT``): every state lost, valves closed.
+
+        Parameters
+        ----------
+        cause : str
+            the ``BOOT`` frame's reset cause, one of :data:`~softtwin.protocol.RESET_CAUSES`.
+        """
         self.twin.reset_board(cause)
         log.info("sim: board reset (%s)", cause)
 
     def set_estop_input(self, pressed: bool) -> None:
+        """Press or release the board's emergency-stop input.
+
+        Parameters
+        ----------
+        pressed : bool
+            press (True) or release (False).
+        """
         self.twin.press_estop(pressed)
 
     def set_sensor_fault(self, sensor: str, module: int, fault: str | None) -> None:
+        """Switch a sensor fault on or off (:meth:`softtwin.twin.robot.SimulatedRobot.set_sensor_fault`).
+
+        Parameters
+        ----------
+        sensor : {"tof", "imu"}
+            which kind.
+        module : int
+            1-based.
+        fault : str or None
+            the fault (None: healthy).
+        """
         self.twin.set_sensor_fault(sensor, module, fault)
 
     def truth(self):
@@ -212,7 +248,13 @@ def main(argv: list[str] | None = None) -> int:
     SIGTERM (for benchmarks and fault tests: the server then talks to it with ``softtwin serve
     --serial PATH``, and may be killed and restarted while the twin lives on). ``--events``
     then prints every valve change and every host line the firmware receives, with its
-    ``time.monotonic()`` (see :func:`_event_reporter`)."""
+    ``time.monotonic()`` (see :func:`_event_reporter`).
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments (default ``sys.argv[1:]``).
+    """
     import argparse
     import signal
     import sys

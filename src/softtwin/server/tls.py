@@ -40,14 +40,20 @@ def local_addresses() -> list[str]:
             continue
         for family, *_rest, addr in infos:
             if family in (socket.AF_INET, socket.AF_INET6):
-                ip = addr[0].split("%")[0]
+                ip = str(addr[0]).split("%")[0]
                 if ip not in out:
                     out.append(ip)
     return out
 
 
 def fingerprint(cert_pem: bytes) -> str:
-    """SHA-256 fingerprint ``AB:CD:...`` of a PEM certificate."""
+    """SHA-256 fingerprint ``AB:CD:...`` of a PEM certificate.
+
+    Parameters
+    ----------
+    cert_pem : bytes
+        the certificate, PEM.
+    """
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes
 
@@ -72,6 +78,16 @@ def _covers(cert_pem: bytes, names: list[str], ips: list[str]) -> bool:
 
 def self_signed(directory: str | Path | None = None, days: int = 825) -> tuple[Path, Path]:
     """The cached self-signed certificate and key, made (again) when missing or outdated.
+
+    Outdated: it expires within 7 days, or does not name this machine's host names and
+    addresses.
+
+    Parameters
+    ----------
+    directory : str or Path, optional
+        where they are kept (default :func:`cache_dir`).
+    days : int [days]
+        validity of a new certificate.
 
     Returns
     -------
@@ -114,7 +130,13 @@ def self_signed(directory: str | Path | None = None, days: int = 825) -> tuple[P
 
 
 def server_context(cert: str | Path, key: str | Path) -> ssl.SSLContext:
-    """A TLS server context (TLS 1.2+) for ``cert``/``key`` (PEM files)."""
+    """A TLS server context (TLS 1.2+).
+
+    Parameters
+    ----------
+    cert, key : str or Path
+        the certificate and its private key, PEM files.
+    """
     ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
     ctx.minimum_version = ssl.TLSVersion.TLSv1_2
     ctx.load_cert_chain(str(cert), str(key))

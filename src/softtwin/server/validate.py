@@ -50,7 +50,9 @@ _MODULE_KEYS = _MODULE_REQUIRED + ("tof_offset_mm", "imu_frame")
 class MessageError(ValueError):
     """A refused client message.
 
-    Attributes
+    The parameters are kept as attributes of the same names.
+
+    Parameters
     ----------
     code : str
         The API's error code (``bad_json``, ``bad_message``, ``unknown_type``, ...).
@@ -79,7 +81,13 @@ def _no_constant(name: str):
 
 
 def parse_json(text: str | bytes) -> Any:
-    """Parse JSON text strictly (no NaN / Infinity); MessageError ``bad_json`` otherwise."""
+    """Parse JSON text strictly (no NaN / Infinity); MessageError ``bad_json`` otherwise.
+
+    Parameters
+    ----------
+    text : str or bytes
+        a client's message.
+    """
     try:
         return json.loads(text, parse_constant=_no_constant)
     except (ValueError, RecursionError) as exc:
@@ -105,7 +113,13 @@ def _kind(v: Any) -> str:
 
 
 def is_number(v: Any) -> bool:
-    """A JSON Schema ``number`` (not a bool)."""
+    """A JSON Schema ``number`` (not a bool).
+
+    Parameters
+    ----------
+    v : Any
+        a decoded JSON value.
+    """
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
@@ -129,7 +143,13 @@ def _magnitude(v: Any) -> str:
 
 
 def is_integer(v: Any) -> bool:
-    """A JSON Schema ``integer``: an int, or a float with an integral value (2020-12)."""
+    """A JSON Schema ``integer``: an int, or a float with an integral value (2020-12).
+
+    Parameters
+    ----------
+    v : Any
+        a decoded JSON value.
+    """
     if isinstance(v, bool):
         return False
     if isinstance(v, int):

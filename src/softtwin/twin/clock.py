@@ -48,7 +48,13 @@ class Clock(Protocol):
         ...
 
     def sleep(self, dt_s: float) -> None:
-        """Let ``dt_s`` [s] pass (real sleep, or run the virtual world forward)."""
+        """Let ``dt_s`` pass (real sleep, or run the virtual world forward).
+
+        Parameters
+        ----------
+        dt_s : float [s]
+            how long, >= 0.
+        """
         ...
 
 
@@ -81,7 +87,13 @@ class RealClock:
         return time.monotonic_ns()
 
     def sleep(self, dt_s: float) -> None:
-        """``time.sleep(dt_s)`` [s]."""
+        """``time.sleep(dt_s)``.
+
+        Parameters
+        ----------
+        dt_s : float [s]
+            how long, >= 0.
+        """
         time.sleep(_check_dt(dt_s, "RealClock.sleep"))
 
     def __repr__(self) -> str:
@@ -125,30 +137,59 @@ class VirtualClock:
         return self._ns
 
     def advance(self, dt_s: float) -> float:
-        """Move time forward by ``dt_s`` [s] (rounded to the ns); return the new time [s].
+        """Move time forward by ``dt_s`` (rounded to the ns); return the new time [s].
 
         Only moves the clock: nothing else runs (see :meth:`sleep`).
+
+        Parameters
+        ----------
+        dt_s : float [s]
+            how far, >= 0.
         """
         self._ns += int(round(_check_dt(dt_s, "VirtualClock.advance") * NS_PER_S))
         return self.now()
 
     def advance_ns(self, dt_ns: int) -> None:
-        """Move time forward by ``dt_ns`` [ns] (an int >= 0)."""
+        """Move time forward by ``dt_ns``.
+
+        Parameters
+        ----------
+        dt_ns : int [ns]
+            how far, >= 0.
+        """
         if isinstance(dt_ns, bool) or not isinstance(dt_ns, int) or dt_ns < 0:
             raise ValueError(f"VirtualClock.advance_ns: {dt_ns!r} must be an int >= 0 [ns]")
         self._ns += dt_ns
 
     def advance_to_ns(self, t_ns: int) -> None:
-        """Move time forward to ``t_ns`` [ns]; a time in the past leaves the clock unchanged."""
+        """Move time forward to ``t_ns``; a time in the past leaves the clock unchanged.
+
+        Parameters
+        ----------
+        t_ns : int [ns]
+            the new time.
+        """
         if t_ns > self._ns:
             self._ns = int(t_ns)
 
     def advance_to(self, t_s: float) -> None:
-        """Move time forward to ``t_s`` [s]; a time in the past leaves the clock unchanged."""
+        """Move time forward to ``t_s``; a time in the past leaves the clock unchanged.
+
+        Parameters
+        ----------
+        t_s : float [s]
+            the new time (rounded to the ns).
+        """
         self.advance_to_ns(int(round(t_s * NS_PER_S)))
 
     def sleep(self, dt_s: float) -> None:
-        """Let ``dt_s`` [s] pass: run the driver up to now + dt_s, or just advance."""
+        """Let ``dt_s`` pass: run the driver up to now + dt_s, or just advance.
+
+        Parameters
+        ----------
+        dt_s : float [s]
+            how long, >= 0.
+        """
         dt_s = _check_dt(dt_s, "VirtualClock.sleep")
         end_ns = self._ns + int(round(dt_s * NS_PER_S))
         if self.driver is not None:

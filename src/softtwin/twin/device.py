@@ -79,7 +79,15 @@ class LineFaults:
 
     def configure(self, drop: float | None = None, corrupt: float | None = None,
                   delay_s: float | None = None) -> None:
-        """Change any of ``drop``, ``corrupt`` (probabilities 0..1) and ``delay_s`` [s]."""
+        """Change any of the faults; None keeps one as it is.
+
+        Parameters
+        ----------
+        drop, corrupt : float or None
+            probabilities, 0..1.
+        delay_s : float or None [s]
+            delay of every line, >= 0.
+        """
         for name, v, hi in (("drop", drop, 1.0), ("corrupt", corrupt, 1.0),
                             ("delay_s", delay_s, math.inf)):
             if v is None:
@@ -93,7 +101,15 @@ class LineFaults:
         return self.drop > 0 or self.corrupt > 0 or self.delay_s > 0
 
     def apply(self, line: bytes, now_s: float) -> tuple[float, bytes] | None:
-        """What becomes of ``line`` sent at ``now_s``: (arrival time [s], bytes) or None."""
+        """What becomes of ``line`` sent at ``now_s``: (arrival time [s], bytes) or None (dropped).
+
+        Parameters
+        ----------
+        line : bytes
+            one line, with its LF.
+        now_s : float [s]
+            when it was sent.
+        """
         if self.drop > 0 and self.rng.random() < self.drop:
             self.dropped += 1
             return None
@@ -215,6 +231,11 @@ class VirtualDevice(DeviceCommands):
     def open(self, wait_s: float | None = None) -> bool:
         """Wait for the board's ``BOOT``, handshake; True when ready (virtual time passes).
 
+        Parameters
+        ----------
+        wait_s : float or None [s]
+            virtual time to wait at most (None: the session's boot and handshake time-outs).
+
         Raises
         ------
         LinkError
@@ -233,7 +254,13 @@ class VirtualDevice(DeviceCommands):
         return s.state == READY
 
     def close(self, timeout_s: float = 1.0) -> None:
-        """Send ``CLOSE`` (best effort), stop heartbeats. Idempotent."""
+        """Send ``CLOSE`` (best effort), stop heartbeats. Idempotent.
+
+        Parameters
+        ----------
+        timeout_s : float [s]
+            unused: kept for the ``SerialLink`` interface (the ``CLOSE`` waits 0.2 s).
+        """
         if self._closed:
             return
         if self.session.state == READY:
@@ -253,12 +280,26 @@ class VirtualDevice(DeviceCommands):
         self.close()
 
     def wait_state(self, state: str, timeout_s: float) -> bool:
-        """Run until the device is in ``state`` (True) or ``timeout_s`` [s] passed (False)."""
+        """Run until the device is in ``state`` (True) or ``timeout_s`` passed (False).
+
+        Parameters
+        ----------
+        state : str
+            a session state, e.g. :data:`~softtwin.serial.events.READY`.
+        timeout_s : float [s]
+            virtual time to wait at most.
+        """
         self.advance_to(self.clock.now() + timeout_s, until=lambda: self.session.state == state)
         return self.session.state == state
 
     def get_telemetry(self, timeout_s: float | None = 0.0) -> Sample | None:
-        """Oldest queued sample, running up to ``timeout_s`` [s] for one; None if none came."""
+        """Oldest queued sample, running up to ``timeout_s`` for one; None if none came.
+
+        Parameters
+        ----------
+        timeout_s : float or None [s]
+            virtual time to run for a sample (0 or None: only what is queued).
+        """
         if not len(self.telemetry) and timeout_s:
             horizon = 3600.0 if timeout_s is None else timeout_s
             self.advance_to(self.clock.now() + horizon, until=lambda: len(self.telemetry) > 0)
@@ -314,12 +355,25 @@ class VirtualDevice(DeviceCommands):
 
     # ------------------------------------------------------------------ fault switches
     def reset_board(self, cause: str = "EXT") -> None:
-        """Reset the board now (it sends ``BOOT``; its state is lost; the device recovers)."""
+        """Reset the board now (it sends ``BOOT``; its state is lost; the device recovers).
+
+        Parameters
+        ----------
+        cause : str
+            the ``BOOT`` frame's reset cause, one of :data:`~softtwin.protocol.RESET_CAUSES`.
+        """
         self.firmware.boot(cause)
 
     def set_line_faults(self, direction: str = "rx", **kw) -> None:
-        """Configure frame faults: ``direction`` ``"rx"`` (firmware -> host), ``"tx"``
-        (host -> firmware) or ``"both"``; keywords ``drop``, ``corrupt``, ``delay_s``."""
+        """Configure frame faults of one or both directions of the line.
+
+        Parameters
+        ----------
+        direction : str
+            ``"rx"`` (firmware -> host), ``"tx"`` (host -> firmware) or ``"both"``.
+        **kw
+            ``drop``, ``corrupt``, ``delay_s``: see :meth:`LineFaults.configure`.
+        """
         dirs = ("tx", "rx") if direction == "both" else (direction,)
         for d in dirs:
             if d not in self.faults:
@@ -328,13 +382,27 @@ class VirtualDevice(DeviceCommands):
 
     # ------------------------------------------------------------------ running
     def advance(self, dt_s: float) -> None:
-        """Run robot, firmware and host for ``dt_s`` [s] of virtual time."""
+        """Run robot, firmware and host for ``dt_s`` of virtual time.
+
+        Parameters
+        ----------
+        dt_s : float [s]
+            how long, >= 0.
+        """
         if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s >= 0):
             raise ValueError(f"advance: dt_s {dt_s!r} must be a finite number >= 0 [s]")
         self.advance_to(self.clock.now() + dt_s)
 
     def advance_to(self, t_end_s: float, until: Callable[[], bool] | None = None) -> None:
-        """Run up to clock time ``t_end_s`` [s] (or until ``until()`` is true), event by event."""
+        """Run up to clock time ``t_end_s`` (or until ``until()`` is true), event by event.
+
+        Parameters
+        ----------
+        t_end_s : float [s]
+            the virtual clock time to stop at.
+        until : callable () -> bool, optional
+            checked after each event: True stops early.
+        """
         clock, fw, s = self.clock, self.firmware, self.session
         end_ns = int(round(t_end_s * 1e9))
         same = 0

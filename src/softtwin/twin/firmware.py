@@ -274,6 +274,11 @@ class FirmwareEmulator:
 
         Bytes received but not processed and frames not yet transmitted are lost; the
         simulated robot keeps its air (its valves close).
+
+        Parameters
+        ----------
+        reset_cause : str
+            the ``BOOT`` frame's cause, one of :data:`~softtwin.protocol.RESET_CAUSES`.
         """
         if reset_cause not in p.RESET_CAUSES:
             raise ValueError(f"reset_cause {reset_cause!r} not one of {', '.join(p.RESET_CAUSES)}")
@@ -314,6 +319,11 @@ class FirmwareEmulator:
         """Bytes from the host arrive in the receive buffer (processed by :meth:`tick`).
 
         Bytes that do not fit in ``rx_buffer_bytes`` are lost (``rx_overflow``).
+
+        Parameters
+        ----------
+        data : bytes
+            what the host wrote, any cut.
         """
         data = bytes(data)
         room = self.rx_buffer_bytes - len(self._rx)
@@ -336,7 +346,13 @@ class FirmwareEmulator:
         self._apply_valves()
 
     def set_estop_input(self, pressed: bool) -> None:
-        """Press (True) or release (False) the emergency-stop input (acts at the next tick)."""
+        """Press or release the emergency-stop input (acts at the next tick).
+
+        Parameters
+        ----------
+        pressed : bool
+            press (True) or release (False).
+        """
         self._estop_pressed = bool(pressed)
 
     @property
@@ -391,7 +407,15 @@ class FirmwareEmulator:
         return tuple(c.remaining_ms for c in self.valves.ch)
 
     def index(self, module: int, actuator: int) -> int:
-        """Flat actuator index of ``module`` (1-based) ``actuator`` (0-based)."""
+        """Flat actuator index (0-based, all modules in order) of an actuator.
+
+        Parameters
+        ----------
+        module : int
+            1-based module index.
+        actuator : int
+            0-based actuator index within the module.
+        """
         return int(self._offsets[module - 1]) + actuator
 
     # ------------------------------------------------------------------ the loop
@@ -419,7 +443,13 @@ class FirmwareEmulator:
         self._drain(now_ns)
 
     def next_event_s(self, all_tx: bool = False) -> float:
-        """Clock time [s] of the next tick that has something to do (see :meth:`next_event_ns`)."""
+        """Clock time [s] of the next tick that has something to do.
+
+        Parameters
+        ----------
+        all_tx : bool
+            every frame's end through the line is an event (see :meth:`next_event_ns`).
+        """
         return self.next_event_ns(all_tx) / 1e9
 
     def next_event_ns(self, all_tx: bool = False) -> int:
@@ -430,6 +460,11 @@ class FirmwareEmulator:
         NAK) to come through the line (telemetry frames are taken at the next tick after they
         are through, unless ``all_tx``: then every frame's end is an event). Never earlier
         than now.
+
+        Parameters
+        ----------
+        all_tx : bool
+            every frame's end through the line is an event.
         """
         now_ns = self.clock.now_ns()
         if self._rx or self._estop_pressed != self._estop_input:
@@ -497,6 +532,8 @@ class FirmwareEmulator:
             cmd = ans.execute
             if cmd is not None:
                 self._execute(cmd, now)
+            if ans.ref is None:  # never: only a DROP (skipped above) has no ref
+                continue
             if ans.kind == "VER":
                 L = self.limits
                 self._send(p.VerFrame(self._next_seq(), ans.ref, p.PROTOCOL_VERSION,
@@ -579,7 +616,7 @@ class FirmwareEmulator:
             else:
                 status, calib = int(r.status), int(r.calib)
             roll = pitch = 0
-            if status == p.ImuStatus.OK:
+            if status == p.ImuStatus.OK and r is not None:
                 roll = int(np.clip(round(np.degrees(r.roll_rad) * 100.0), -18000, 18000))
                 pitch = int(np.clip(round(np.degrees(r.pitch_rad) * 100.0), -18000, 18000))
             self._imu_status[m] = status

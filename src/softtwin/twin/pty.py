@@ -64,7 +64,15 @@ _PENDING_MAX = 1 << 16
 
 
 def point_symlink(link: str | Path, target: str) -> None:
-    """Atomically (re-)point the symlink ``link`` at ``target``."""
+    """Atomically (re-)point a symlink.
+
+    Parameters
+    ----------
+    link : str or Path
+        the symlink (replaced if it exists).
+    target : str
+        what it points at (e.g. the pty's device path).
+    """
     link = Path(link)
     tmp = link.with_name(f".{link.name}.{os.getpid()}.tmp")
     if tmp.is_symlink() or tmp.exists():
@@ -191,8 +199,16 @@ class PtyTwin:
 
     # ------------------------------------------------------------------ fault switches
     def set_line_faults(self, direction: str = "tx", **kw) -> None:
-        """Frame faults: ``direction`` ``"tx"`` (firmware -> host), ``"rx"`` (host ->
-        firmware) or ``"both"``; keywords ``drop``, ``corrupt`` (probabilities), ``delay_s``."""
+        """Configure frame faults of one or both directions of the line.
+
+        Parameters
+        ----------
+        direction : str
+            ``"tx"`` (firmware -> host), ``"rx"`` (host -> firmware) or ``"both"``.
+        **kw
+            ``drop``, ``corrupt`` (probabilities), ``delay_s`` [s]: see
+            :meth:`~softtwin.twin.device.LineFaults.configure`.
+        """
         dirs = ("tx", "rx") if direction == "both" else (direction,)
         with self._lock:
             for d in dirs:
@@ -201,22 +217,56 @@ class PtyTwin:
                 self.faults[d].configure(**kw)
 
     def set_sensor_fault(self, sensor: str, module: int, fault: str | None) -> None:
-        """See :meth:`SimulatedRobot.set_sensor_fault`."""
+        """Switch a sensor fault on or off (:meth:`SimulatedRobot.set_sensor_fault`).
+
+        Parameters
+        ----------
+        sensor : {"tof", "imu"}
+            which kind.
+        module : int
+            1-based.
+        fault : str or None
+            the fault (None: healthy), as for :meth:`SimulatedRobot.set_sensor_fault`.
+        """
         with self._lock:
             self.sim.set_sensor_fault(sensor, module, fault)
 
     def freeze(self, sensor: str, module: int, on: bool = True) -> None:
-        """Freeze (or unfreeze) a sensor."""
+        """Freeze (or unfreeze) a sensor.
+
+        Parameters
+        ----------
+        sensor : {"tof", "imu"}
+            which kind.
+        module : int
+            1-based.
+        on : bool
+            freeze (True) or unfreeze (False).
+        """
         with self._lock:
             self.sim.freeze(sensor, module, on)
 
     def press_estop(self, pressed: bool = True) -> None:
-        """Press (or release) the emergency-stop input."""
+        """Press (or release) the emergency-stop input.
+
+        Parameters
+        ----------
+        pressed : bool
+            press (True) or release (False).
+        """
         with self._lock:
             self.firmware.set_estop_input(pressed)
 
     def reset_board(self, cause: str = "EXT", hold_s: float = 0.0) -> None:
-        """Reset the board: held ``hold_s`` [s] in reset (silent, valves closed), then BOOT."""
+        """Reset the board: held in reset (silent, valves closed), then BOOT.
+
+        Parameters
+        ----------
+        cause : str
+            the ``BOOT`` frame's reset cause, one of :data:`~softtwin.protocol.RESET_CAUSES`.
+        hold_s : float [s]
+            how long it is held in reset.
+        """
         with self._lock:
             self._begin_reset(hold_s, cause)
 
@@ -342,7 +392,7 @@ class PtyTwin:
         if not f.active:
             deliver(data)
             return
-        *lines, rest = (self._partial[direction] + data).split(b"\n")
+        *lines, rest = bytes(self._partial[direction] + data).split(b"\n")
         self._partial[direction] = bytearray(rest[-_PENDING_MAX:])
         for line in lines:
             out = f.apply(line + b"\n", now)

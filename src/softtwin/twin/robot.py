@@ -132,7 +132,17 @@ class ImuReading:
 
 @dataclass(frozen=True, slots=True)
 class ValveEvent:
-    """A valve change: actuator ``actuator`` (flat, 0-based) set to ``state`` at ``t_s``."""
+    """A valve change.
+
+    Attributes
+    ----------
+    t_s : float [s]
+        when, robot time.
+    actuator : int
+        flat actuator index, 0-based.
+    state : Valve
+        the new valve state.
+    """
 
     t_s: float
     actuator: int
@@ -141,8 +151,20 @@ class ValveEvent:
 
 @dataclass(frozen=True, slots=True)
 class LimitEvent:
-    """An actuator crossed a limit: ``kind`` is ``"over_max"`` (above its module's
-    ``length_max``) or ``"burst"`` (above ``burst_length_mm``)."""
+    """An actuator crossed a limit.
+
+    Attributes
+    ----------
+    t_s : float [s]
+        when, robot time.
+    actuator : int
+        flat actuator index, 0-based.
+    kind : str
+        ``"over_max"`` (above its module's ``length_max``) or ``"burst"`` (above
+        ``burst_length_mm``).
+    length_m : float [m]
+        its length then.
+    """
 
     t_s: float
     actuator: int
@@ -339,12 +361,17 @@ class SimulatedRobot:
         return float(np.min(self._tof_next))
 
     def step(self, t_s: float) -> None:
-        """Advance the robot to ``t_s`` [s] with the current valves; sample the sensors due.
+        """Advance the robot to ``t_s`` with the current valves; sample the sensors due.
 
         TOF readings are made at once; IMU samples are kept as the true lengths at their
         sample times and turned into readings when :meth:`readings_due` asks for them (without
         ``imu_every_sample`` only the newest is kept). A time at or before the current one does
         nothing.
+
+        Parameters
+        ----------
+        t_s : float [s]
+            robot time to advance to.
         """
         t_s = float(t_s)
         if not t_s > self.t_s:
@@ -427,6 +454,11 @@ class SimulatedRobot:
     def truth(self, t_s: float | None = None) -> kin.Pose:
         """The true pose (after stepping to ``t_s`` when given): the motion capture.
 
+        Parameters
+        ----------
+        t_s : float [s], optional
+            step to this robot time first (default: the pose now).
+
         Returns
         -------
         softtwin.kinematics.Pose
@@ -439,8 +471,15 @@ class SimulatedRobot:
         return self.pose_of(self.plant.lengths_m)
 
     def pose_of(self, lengths: np.ndarray) -> kin.Pose:
-        """True pose (batched over leading axes) of actuator lengths (..., N) [m]:
-        variable curvature with this robot's skew, plus the payload's sag."""
+        """True pose (batched over leading axes) of actuator lengths.
+
+        Variable curvature with this robot's skew, plus the payload's sag.
+
+        Parameters
+        ----------
+        lengths : ndarray (..., N) [m]
+            actuator lengths.
+        """
         geo = self.geo
         lengths = np.asarray(lengths, dtype=float)
         sag = math.radians(self.sag_deg_per_g * self.payload_g)
@@ -503,6 +542,7 @@ class SimulatedRobot:
         M = self.geo.n_modules
         if not (isinstance(module, int) and 1 <= module <= M):
             raise ValueError(f"set_sensor_fault: module {module!r} outside 1..{M}")
+        allowed: tuple[str, ...]
         if sensor == "tof":
             allowed, table = TOF_FAULTS, self.tof_fault
         elif sensor == "imu":
@@ -516,7 +556,17 @@ class SimulatedRobot:
             self._tof_n[module - 1] = 0
 
     def freeze(self, sensor: str, module: int, on: bool = True) -> None:
-        """Freeze (or unfreeze) a sensor: it repeats its last reading."""
+        """Freeze (or unfreeze) a sensor: it repeats its last reading.
+
+        Parameters
+        ----------
+        sensor : {"tof", "imu"}
+            which kind.
+        module : int
+            1-based.
+        on : bool
+            freeze (True) or unfreeze (False: clears any fault of that sensor).
+        """
         self.set_sensor_fault(sensor, module, "freeze" if on else None)
 
     def clear_sensor_faults(self) -> None:
@@ -526,7 +576,12 @@ class SimulatedRobot:
         self.imu_fault = [None] * M
 
     def ideal_readings(self, lengths: np.ndarray):
-        """Noise-free sensor readings of the true pose of lengths (K, N) [m].
+        """Noise-free sensor readings of the true pose of actuator lengths.
+
+        Parameters
+        ----------
+        lengths : ndarray (K, N) [m]
+            K samples of the N actuator lengths.
 
         Returns
         -------

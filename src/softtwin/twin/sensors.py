@@ -109,7 +109,13 @@ class SensorParams:
 
     @classmethod
     def from_table(cls, table: Mapping[str, float] | None) -> "SensorParams":
-        """From a robot TOML ``[sensors]`` table (missing keys take the defaults)."""
+        """From a robot TOML ``[sensors]`` table (missing keys take the defaults).
+
+        Parameters
+        ----------
+        table : mapping of str to float, or None
+            the table, keys as the attributes (None: all defaults).
+        """
         table = dict(table or {})
         known = {f.name for f in fields(cls)}
         bad = sorted(set(table) - known)
@@ -143,6 +149,13 @@ class TofModel:
         The first reading comes at a uniformly random phase within one period of ``t0_s``;
         intervals are ``1 / tof_rate_hz + tof_jitter_s * j`` with j = +1/sqrt(3) (p = 3/4) or
         -sqrt(3) (p = 1/4): zero mean, unit variance, the two-valued intervals of the data.
+
+        Parameters
+        ----------
+        t0_s, t1_s : float [s]
+            the interval.
+        rng : numpy.random.Generator
+            draws the phase and the jitter.
 
         Returns
         -------
@@ -206,6 +219,8 @@ class TofModel:
             when the port is opened.
         level_m : float [m]
             distance the sensor saw before (at rest: no outliers).
+        rng : numpy.random.Generator
+            draws times and noise.
         n : int, optional
             number of stale readings (default ``tof_stale_readings``).
         truncate_first : bool
@@ -240,13 +255,29 @@ class ImuModel:
         self.params = SensorParams() if params is None else params
 
     def sample_times(self, t0_s: float, t1_s: float, rng: np.random.Generator) -> np.ndarray:
-        """Reading times in [t0_s, t1_s) at ``imu_rate_hz`` with a random phase, ndarray (k,) [s]."""
+        """Reading times in [t0_s, t1_s) at ``imu_rate_hz`` with a random phase, ndarray (k,) [s].
+
+        Parameters
+        ----------
+        t0_s, t1_s : float [s]
+            the interval.
+        rng : numpy.random.Generator
+            draws the phase.
+        """
         P = 1.0 / self.params.imu_rate_hz
         t = t0_s + rng.random() * P + P * np.arange(int(math.ceil((t1_s - t0_s) / P)) + 1)
         return t[t < t1_s]
 
     def draw_bias(self, n_sensors: int, rng: np.random.Generator) -> np.ndarray:
-        """Constant biases, ndarray (n_sensors, 2) [rad]: roll, pitch; N(0, imu_bias_deg)."""
+        """Constant biases, ndarray (n_sensors, 2) [rad]: roll, pitch; N(0, imu_bias_deg).
+
+        Parameters
+        ----------
+        n_sensors : int
+            number of IMUs.
+        rng : numpy.random.Generator
+            draws the biases.
+        """
         return np.deg2rad(self.params.imu_bias_deg) * rng.standard_normal((n_sensors, 2))
 
     def measure(
@@ -273,7 +304,8 @@ class ImuModel:
         r = np.asarray(roll_rad, float)
         q = np.asarray(pitch_rad, float)
         s = np.deg2rad(self.params.imu_sigma_deg)
-        br = bq = 0.0
+        br: float | np.ndarray = 0.0
+        bq: float | np.ndarray = 0.0
         if bias is not None:
             b = np.asarray(bias, float)
             br, bq = b[..., 0], b[..., 1]

@@ -131,15 +131,26 @@ FOXGLOVE_SCHEMAS: dict[str, dict] = {
 # --- builders -----------------------------------------------------------------------------------
 
 def foxglove_time(t_ns: int) -> dict[str, int]:
-    """``{"sec", "nsec"}`` of a time in integer nanoseconds (negative times clamp to 0 s)."""
+    """``{"sec", "nsec"}`` of a time (negative times clamp to 0 s).
+
+    Parameters
+    ----------
+    t_ns : int [ns]
+        the time.
+    """
     sec, nsec = divmod(int(t_ns), 1_000_000_000)
     return {"sec": max(0, sec), "nsec": nsec}
 
 
 def quaternion(R) -> dict[str, float]:
-    """``{"x", "y", "z", "w"}`` of one rotation matrix (3, 3): a ``foxglove.Quaternion``.
+    """``{"x", "y", "z", "w"}`` of one rotation matrix: a ``foxglove.Quaternion``.
 
     The format adapter of :func:`softtwin.model.rotations.quaternion_from_matrix` (w >= 0).
+
+    Parameters
+    ----------
+    R : array_like (3, 3)
+        the rotation matrix.
     """
     x, y, z, w = (float(v) for v in quaternion_from_matrix(R))
     return {"x": x, "y": y, "z": z, "w": w}

@@ -125,7 +125,13 @@ def scene_geometry(geo: kin.Geometry, pose: kin.Pose) -> SceneGeometry | None:
 
 
 def disc_color(k: int) -> tuple[float, float, float, float]:
-    """RGBA of disc ``k`` of :class:`SceneGeometry` (0: the base)."""
+    """RGBA of a disc of :class:`SceneGeometry`.
+
+    Parameters
+    ----------
+    k : int
+        disc index (0: the base).
+    """
     return BASE_COLOR if k == 0 else PLATFORM_COLOR
 
 
