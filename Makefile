@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 SYSTEM_DEPS ?= tools/system-deps.sh
 DEPS_SET := $(if $(filter test test-%,$(MAKECMDGOALS)),test,run)
 
-.PHONY: run test setup system-deps test-python test-firmware test-web web clean
+.PHONY: run test setup system-deps lint test-python test-firmware test-web web clean
 
 setup: system-deps $(STAMP)
 
@@ -32,7 +32,13 @@ run: setup web
 web:
 	$(MAKE) -C web build
 
-test: setup test-python test-firmware test-web
+test: setup lint test-python test-firmware test-web
+
+# ruff (lint and format) and mypy keep the Python honest
+lint: setup
+	$(VENV)/bin/ruff check src tests benchmarks protocol
+	$(VENV)/bin/ruff format --check src tests benchmarks protocol
+	$(VENV)/bin/mypy
 
 test-python: setup
 	$(VENV)/bin/pytest

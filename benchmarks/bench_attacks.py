@@ -40,19 +40,28 @@ def main(argv: list[str] | None = None) -> int:
         if args.orphans:
             t = time.monotonic()
             f = orphan_move_trials(srv, args.orphans, seed=args.seed)
-            out["orphans"] = {"trials": f.trials, "with_pulse_after_leave": f.started,
-                              "pulses_after_leave_plus_20ms": f.openings_after, "ownerless_moves": f.ownerless,
-                              "latest_pulse_after_leave_ms": round(f.worst_last_pulse_ms, 1),
-                              "failures": f.failures, "wall_s": round(time.monotonic() - t, 1)}
+            out["orphans"] = {
+                "trials": f.trials,
+                "with_pulse_after_leave": f.started,
+                "pulses_after_leave_plus_20ms": f.openings_after,
+                "ownerless_moves": f.ownerless,
+                "latest_pulse_after_leave_ms": round(f.worst_last_pulse_ms, 1),
+                "failures": f.failures,
+                "wall_s": round(time.monotonic() - t, 1),
+            }
         if args.resets:
             t = time.monotonic()
             r = estop_reset_trials(srv, args.resets, seed=args.seed)
             kinds: dict[str, int] = {}
             for _, kind, _msg in r.outcomes:
                 kinds[kind] = kinds.get(kind, 0) + 1
-            out["estop_reset_move"] = {"trials": r.trials, "reached": r.reached, "outcomes": kinds,
-                                       "not_reached": [o for o in r.outcomes if o[1] != "reached"],
-                                       "wall_s": round(time.monotonic() - t, 1)}
+            out["estop_reset_move"] = {
+                "trials": r.trials,
+                "reached": r.reached,
+                "outcomes": kinds,
+                "not_reached": [o for o in r.outcomes if o[1] != "reached"],
+                "wall_s": round(time.monotonic() - t, 1),
+            }
     finally:
         srv.stop()
     if args.json:

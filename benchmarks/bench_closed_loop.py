@@ -76,19 +76,31 @@ def perturbed_params(robot, seed: int):
     rng = np.random.default_rng(5000 + seed)
     out = []
     for _ in range(robot.n_actuators):
-        out.append(replace(
-            base,
-            stroke_mm=base.stroke_mm * rng.uniform(0.9, 1.1),
-            tau_in_s=base.tau_in_s * rng.uniform(0.8, 1.2),
-            tau_out_s=base.tau_out_s * rng.uniform(0.8, 1.2),
-            creep_fraction=float(np.clip(base.creep_fraction + rng.uniform(-0.03, 0.03), 0.0, 0.9)),
-            tau_creep_s=base.tau_creep_s * rng.uniform(0.8, 1.2),
-        ))
+        out.append(
+            replace(
+                base,
+                stroke_mm=base.stroke_mm * rng.uniform(0.9, 1.1),
+                tau_in_s=base.tau_in_s * rng.uniform(0.8, 1.2),
+                tau_out_s=base.tau_out_s * rng.uniform(0.8, 1.2),
+                creep_fraction=float(np.clip(base.creep_fraction + rng.uniform(-0.03, 0.03), 0.0, 0.9)),
+                tau_creep_s=base.tau_creep_s * rng.uniform(0.8, 1.2),
+            )
+        )
     return out
 
 
-def run(robot, controller: str, seeds: int, moves: int, platform: int | None, perturbed: bool = False,
-        after_s: float = 3.0, loop_args: dict | None = None, tare_s: float = TARE_S, first_seed: int = 0) -> dict:
+def run(
+    robot,
+    controller: str,
+    seeds: int,
+    moves: int,
+    platform: int | None,
+    perturbed: bool = False,
+    after_s: float = 3.0,
+    loop_args: dict | None = None,
+    tare_s: float = TARE_S,
+    first_seed: int = 0,
+) -> dict:
     geo = kin.Geometry.of(robot)
     lo, hi = geo.flat_limits()
     rows = []
@@ -102,9 +114,17 @@ def run(robot, controller: str, seeds: int, moves: int, platform: int | None, pe
         for target in targets_for(geo, seed, moves, platform):
             inside = s.sim.lengths() >= lo - 1e-9
             r = s.move(target, platform, settle_after_s=after_s)
-            rows.append((r.reached, r.time_s, r.true_error_m, r.pulses,
-                         r.status.iterations if r.status else 0, r.true_error_after_m,
-                         room_of(geo, target, platform)))
+            rows.append(
+                (
+                    r.reached,
+                    r.time_s,
+                    r.true_error_m,
+                    r.pulses,
+                    r.status.iterations if r.status else 0,
+                    r.true_error_after_m,
+                    room_of(geo, target, platform),
+                )
+            )
             if r.min_length_m < lo.min() - 1e-4 and inside.all():
                 under += 1
         over += sum(1 for e in s.sim.limit_log[n_log:] if e.kind == "over_max")
@@ -143,8 +163,12 @@ def main() -> None:
     ap.add_argument("--perturbed", action="store_true", help="also: twins whose actuators differ from the model")
     ap.add_argument("--no-pid", action="store_true", help="skip the PID baseline")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON")
-    ap.add_argument("--tare-s", type=float, default=TARE_S,
-                    help=f"IMU calibration window at the start of each twin (default {TARE_S} s; 0: none)")
+    ap.add_argument(
+        "--tare-s",
+        type=float,
+        default=TARE_S,
+        help=f"IMU calibration window at the start of each twin (default {TARE_S} s; 0: none)",
+    )
     ap.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
     ap.add_argument("--loop-args", default="{}", help="JSON keyword arguments for ClosedLoop (tuning)")
     args = ap.parse_args()
@@ -155,28 +179,39 @@ def main() -> None:
     if not args.no_pid:
         results.append(run(robot, "pid", args.seeds, args.moves, args.platform, **kw))
     if args.perturbed:
-        results.append(run(robot, "model", args.seeds, args.moves, args.platform, perturbed=True, loop_args=loop_args, **kw))
+        results.append(
+            run(robot, "model", args.seeds, args.moves, args.platform, perturbed=True, loop_args=loop_args, **kw)
+        )
     if args.json:
         print(json.dumps(results, indent=2))
         return
     where = "tip" if args.platform is None else f"platform {args.platform}"
-    print(f"{robot.name}: {args.seeds} twins x {args.moves} moves of the {where} to reachable random targets, tolerance 3 mm, "
-          f"IMU tare {args.tare_s:g} s")
-    head = (f"{'controller':26s} {'reached':>7s} {'true err med/p99/max [mm]':>25s} {'>3mm':>4s} {'time med/p90 [s]':>16s} "
-            f"{'pulses':>6s} {'iter med/max':>12s} {'err +3 s med/max':>16s} {'>max':>4s} {'<min':>4s} {'wall':>6s}"
-            f"  interior: moves, max [mm], >3mm")
+    print(
+        f"{robot.name}: {args.seeds} twins x {args.moves} moves of the {where} to reachable random targets, "
+        "tolerance 3 mm, "
+        f"IMU tare {args.tare_s:g} s"
+    )
+    head = (
+        f"{'controller':26s} {'reached':>7s} {'true err med/p99/max [mm]':>25s} {'>3mm':>4s} {'time med/p90 [s]':>16s} "
+        f"{'pulses':>6s} {'iter med/max':>12s} {'err +3 s med/max':>16s} {'>max':>4s} {'<min':>4s} {'wall':>6s}"
+        f"  interior: moves, max [mm], >3mm"
+    )
     print(head)
     for r in results:
-        print(f"{r['controller']:26s} {100 * r['reached_share']:6.0f}% "
-              f"{r['true_error_median_mm']:8.2f} / {r['true_error_p99_mm']:5.2f} / {r['true_error_max_mm']:5.2f} "
-              f"{r['over_3mm']:4d}    "
-              f"{r['time_median_s']:6.2f} / {r['time_p90_s']:5.2f}   {r['pulses_median']:6.0f} "
-              f"{r['iterations_median']:7.0f} / {r['iterations_max']:2d}  "
-              f"{r['true_error_after_median_mm']:8.2f} / {r['true_error_after_max_mm']:5.2f} "
-              f"{r['over_max_events']:4d} {r['under_min_moves']:4d} {r['wall_s']:5.0f}s"
-              f"  {r['interior_moves']:4d} {r['interior_true_error_max_mm']:5.2f} {r['interior_over_3mm']:2d}")
-    print(f"interior: targets with an IK solution {ROOM_M * 1e3:g} mm inside every length limit (the room the "
-          "safety bound needs); the others need an actuator closer to a limit than the loop may take it")
+        print(
+            f"{r['controller']:26s} {100 * r['reached_share']:6.0f}% "
+            f"{r['true_error_median_mm']:8.2f} / {r['true_error_p99_mm']:5.2f} / {r['true_error_max_mm']:5.2f} "
+            f"{r['over_3mm']:4d}    "
+            f"{r['time_median_s']:6.2f} / {r['time_p90_s']:5.2f}   {r['pulses_median']:6.0f} "
+            f"{r['iterations_median']:7.0f} / {r['iterations_max']:2d}  "
+            f"{r['true_error_after_median_mm']:8.2f} / {r['true_error_after_max_mm']:5.2f} "
+            f"{r['over_max_events']:4d} {r['under_min_moves']:4d} {r['wall_s']:5.0f}s"
+            f"  {r['interior_moves']:4d} {r['interior_true_error_max_mm']:5.2f} {r['interior_over_3mm']:2d}"
+        )
+    print(
+        f"interior: targets with an IK solution {ROOM_M * 1e3:g} mm inside every length limit (the room the "
+        "safety bound needs); the others need an actuator closer to a limit than the loop may take it"
+    )
 
 
 if __name__ == "__main__":

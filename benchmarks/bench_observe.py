@@ -57,7 +57,10 @@ def main() -> None:
     args = ap.parse_args()
     exe = [sys.executable, "-m", "softtwin.cli"]
     env = dict(os.environ, PYTHONPATH=str(REPO / "src"))
-    print(f"{'modules':>7s} {'rows':>7s} {'offline [Msamp/s]':>18s} {'loop [Msamp/s]':>15s} {'speed-up':>8s} {'update p50 [us]':>15s} {'p99 [us]':>9s}")
+    print(
+        f"{'modules':>7s} {'rows':>7s} {'offline [Msamp/s]':>18s} {'loop [Msamp/s]':>15s} {'speed-up':>8s} "
+        f"{'update p50 [us]':>15s} {'p99 [us]':>9s}"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         for M in (2, 9, 100):
             robot = robot_of(M)
@@ -69,7 +72,9 @@ def main() -> None:
             log_path.write_text(format_sensor_csv(t, tof, roll, pitch))
             out_path = Path(tmp) / f"o{M}.csv"
             t0 = time.perf_counter()
-            subprocess.run(exe + ["observe", "--robot", str(robot_path), "-o", str(out_path), str(log_path)], check=True, env=env)
+            subprocess.run(
+                exe + ["observe", "--robot", str(robot_path), "-o", str(out_path), str(log_path)], check=True, env=env
+            )
             offline = rows * M / (time.perf_counter() - t0)
             n_loop = min(rows, 2000)
             naive = make_observer("cc", robot)
@@ -84,7 +89,10 @@ def main() -> None:
                 s = time.perf_counter()
                 obs.update(t[k], tof[k], roll[k], pitch[k])
                 lat[k] = time.perf_counter() - s
-            print(f"{M:7d} {rows:7d} {offline / 1e6:18.3f} {loop / 1e6:15.3f} {offline / loop:8.1f} {np.median(lat) * 1e6:15.0f} {np.percentile(lat, 99) * 1e6:9.0f}")
+            print(
+                f"{M:7d} {rows:7d} {offline / 1e6:18.3f} {loop / 1e6:15.3f} {offline / loop:8.1f} "
+                f"{np.median(lat) * 1e6:15.0f} {np.percentile(lat, 99) * 1e6:9.0f}"
+            )
 
 
 def _toml(robot) -> str:

@@ -69,7 +69,9 @@ def plot(robot, folder: Path) -> None:
     fig, ax = plt.subplots(figsize=(8, 3.2))
     ax.plot(t[sel], 1e3 * z[sel], ".", ms=3, color="0.6", label="raw TOF")
     ax.plot(t[sel], 1e3 * zero_phase_reference(t, z)[sel], color="k", lw=1, label="zero-phase reference")
-    ax.plot(t[sel], 1e3 * run_filter(KalmanFilter(), t, z)[sel], color="tab:red", label="paper's Kalman (Q=0.01, R=0.40)")
+    ax.plot(
+        t[sel], 1e3 * run_filter(KalmanFilter(), t, z)[sel], color="tab:red", label="paper's Kalman (Q=0.01, R=0.40)"
+    )
     ax.plot(t[sel], 1e3 * run_filter(GatedKalmanFilter(), t, z)[sel], color="tab:blue", label="gated Kalman (default)")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("height [mm]")

@@ -55,7 +55,10 @@ def main() -> None:
         t0 = time.perf_counter()
         for _ in range(20):
             replay(params, longest.pulses, longest.t_s)
-        print(f"replay of {longest.name} ({longest.t_s.size} readings, {len(longest.pulses)} pulses), {p} parameter set(s): {(time.perf_counter() - t0) / 20 * 1e3:.1f} ms")
+        print(
+            f"replay of {longest.name} ({longest.t_s.size} readings, {len(longest.pulses)} pulses), {p} parameter "
+            f"set(s): {(time.perf_counter() - t0) / 20 * 1e3:.1f} ms"
+        )
     t0 = time.perf_counter()
     tof = cal.fit_tof(logs)
     cal.fit_actuator(logs, tof.sigma_rel, per_log=False)

@@ -54,12 +54,11 @@ async def _viewers(url: str, token: str, n: int, seconds: float) -> dict:
 
     async def one(i: int) -> None:
         async with connect(url, compression=None, max_size=2**22) as ws:
-            await ws.send(json.dumps({"type": "hello", "token": token, "role": "viewer",
-                                      "client": f"bench-{i}"}))
+            await ws.send(json.dumps({"type": "hello", "token": token, "role": "viewer", "client": f"bench-{i}"}))
             while time.monotonic() < stop:
                 try:
                     m = await asyncio.wait_for(ws.recv(), max(0.01, stop - time.monotonic()))
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     break
                 if m.startswith('{"type":"state"'):
                     counts[i] += 1
@@ -94,28 +93,55 @@ def reference_child(argv: list[str]) -> int:
         wall.append(time.monotonic() - t0)
         t_next += 0.02
     pct = lambda a, q: float(np.percentile(np.asarray(a) * 1e3, q))  # noqa: E731
-    print(json.dumps({"work_ms": work_s * 1e3, "n": len(wall), "wall_p50": pct(wall, 50),
-                      "wall_p99": pct(wall, 99), "late_p50": pct(late, 50), "late_p99": pct(late, 99)}),
-          flush=True)
+    print(
+        json.dumps(
+            {
+                "work_ms": work_s * 1e3,
+                "n": len(wall),
+                "wall_p50": pct(wall, 50),
+                "wall_p99": pct(wall, 99),
+                "late_p50": pct(late, 50),
+                "late_p99": pct(late, 99),
+            }
+        ),
+        flush=True,
+    )
     return 0
 
 
-def bench_robot(robot: Path, viewers: int, seconds: float, warmup_s: float = 1.5,
-                record: bool = True, reference_ms: float = 0.7) -> dict:
+def bench_robot(
+    robot: Path, viewers: int, seconds: float, warmup_s: float = 1.5, record: bool = True, reference_ms: float = 0.7
+) -> dict:
     from softtwin.serve import build_parser, serve_async
 
     env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
-    twin = subprocess.Popen([sys.executable, "-m", "softtwin.server.sim", "--robot", str(robot),
-                             "--baud", "1000000"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            text=True, env=env)
+    twin = subprocess.Popen(
+        [sys.executable, "-m", "softtwin.server.sim", "--robot", str(robot), "--baud", "1000000"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     port = twin.stdout.readline().split("port:", 1)[1].strip()
     import tempfile
 
     rec_dir = tempfile.mkdtemp(prefix="bench-rec-")
-    args = build_parser().parse_args([
-        "serve", "--serial", port, "--port", "0", "--robot", str(robot),
-        *(["--record", rec_dir] if record else ["--no-record"]),
-        "--state-rate", "50", "--log-level", "WARNING"])
+    args = build_parser().parse_args(
+        [
+            "serve",
+            "--serial",
+            port,
+            "--port",
+            "0",
+            "--robot",
+            str(robot),
+            *(["--record", rec_dir] if record else ["--no-record"]),
+            "--state-rate",
+            "50",
+            "--log-level",
+            "WARNING",
+        ]
+    )
     box: dict = {}
     ready = threading.Event()
 
@@ -123,6 +149,7 @@ def bench_robot(robot: Path, viewers: int, seconds: float, warmup_s: float = 1.5
         def on_ready(h):
             box["h"] = h
             ready.set()
+
         asyncio.run(serve_async(args, on_ready))
 
     t = threading.Thread(target=run, daemon=True)
@@ -134,14 +161,24 @@ def bench_robot(robot: Path, viewers: int, seconds: float, warmup_s: float = 1.5
     while svc.link_api_state != "ready" and time.monotonic() < deadline:
         time.sleep(0.02)
     child = subprocess.Popen(
-        [sys.executable, __file__, "--viewers-child", h.ws_url, h.token, str(viewers),
-         str(seconds + warmup_s)], stdout=subprocess.PIPE, text=True,
-        env=env)
+        [sys.executable, __file__, "--viewers-child", h.ws_url, h.token, str(viewers), str(seconds + warmup_s)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     while len(svc.clients) < viewers and time.monotonic() < deadline + 10:
         time.sleep(0.02)
     time.sleep(warmup_s)
-    ref = subprocess.Popen([sys.executable, __file__, "--reference-child", str(seconds), str(reference_ms)],
-                           stdout=subprocess.PIPE, text=True, env=env) if reference_ms > 0 else None
+    ref = (
+        subprocess.Popen(
+            [sys.executable, __file__, "--reference-child", str(seconds), str(reference_ms)],
+            stdout=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        if reference_ms > 0
+        else None
+    )
     svc.latency.clear()
     time.sleep(seconds)
     stats = svc.latency.percentiles_ms((50, 99))
@@ -156,12 +193,20 @@ def bench_robot(robot: Path, viewers: int, seconds: float, warmup_s: float = 1.5
     shutil.rmtree(rec_dir, ignore_errors=True)
     n_states = stats["latency"]["n"]
     return {
-        "robot": robot.name, "modules": svc.robot.n_modules, "viewers": viewers,
-        "seconds": seconds, "states_per_s": n_states / seconds,
-        "latency_ms": stats["latency"], "age_ms": stats["age"], "cpu_ms": stats["cpu"],
+        "robot": robot.name,
+        "modules": svc.robot.n_modules,
+        "viewers": viewers,
+        "seconds": seconds,
+        "states_per_s": n_states / seconds,
+        "latency_ms": stats["latency"],
+        "age_ms": stats["age"],
+        "cpu_ms": stats["cpu"],
         "wake_ms": stats["wake"],
-        "viewer_states_min": min(counts["states"]), "loop_longest_gap_ms": svc.watchdog.longest_s * 1e3,
-        "load_avg_1min": os.getloadavg()[0], "cpus": os.cpu_count(), "reference_ms": reference,
+        "viewer_states_min": min(counts["states"]),
+        "loop_longest_gap_ms": svc.watchdog.longest_s * 1e3,
+        "load_avg_1min": os.getloadavg()[0],
+        "cpus": os.cpu_count(),
+        "reference_ms": reference,
     }
 
 
@@ -240,8 +285,9 @@ def bench_safety(repeats: int = 8) -> dict:
             if kind == "estop":
                 t0 = time.monotonic()
                 viewer.send('{"type":"estop"}')
-                _, t_state = until(viewer, lambda m: m["type"] == "state" and set(m["valves"]) == {"V"}
-                                   and svc.t0 + m["t_s"] >= t0)  # not one still buffered from before
+                _, t_state = until(
+                    viewer, lambda m: m["type"] == "state" and set(m["valves"]) == {"V"} and svc.t0 + m["t_s"] >= t0
+                )  # not one still buffered from before
                 estop_wire.append(twin_rx("ESTOP", t0) - t0)
                 estop_state.append(t_state - t0)
                 stop_hb.set()
@@ -267,8 +313,12 @@ def bench_safety(repeats: int = 8) -> dict:
         a = np.asarray(v) * 1e3
         return {"p50": float(np.median(a)), "max": float(a.max()), "n": int(a.size)}
 
-    return {"estop_to_firmware_ms": st(estop_wire), "estop_to_vent_state_ms": st(estop_state),
-            "heartbeat_close_after_last_message_ms": st(hb), "skipped": skipped}
+    return {
+        "estop_to_firmware_ms": st(estop_wire),
+        "estop_to_vent_state_ms": st(estop_state),
+        "heartbeat_close_after_last_message_ms": st(hb),
+        "skipped": skipped,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -282,45 +332,69 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--viewers", type=int, default=10)
     p.add_argument("--robots", nargs="*", default=["robots/peter.toml", "robots/peter-9.toml"])
     p.add_argument("--json", action="store_true")
-    p.add_argument("--no-record", action="store_true", help="without the MCAP recording (default: recording, as serve does)")
-    p.add_argument("--reference-ms", type=float, default=0.7, metavar="MS",
-                   help="alongside, a process doing MS of CPU work at 50 Hz measures the machine's own "
-                   "floor (wall time and wake-up lateness; 0: off)")
-    p.add_argument("--safety", type=int, default=0, metavar="N",
-                   help="also measure N e-stops and N heartbeat losses on the twin")
+    p.add_argument(
+        "--no-record", action="store_true", help="without the MCAP recording (default: recording, as serve does)"
+    )
+    p.add_argument(
+        "--reference-ms",
+        type=float,
+        default=0.7,
+        metavar="MS",
+        help="alongside, a process doing MS of CPU work at 50 Hz measures the machine's own "
+        "floor (wall time and wake-up lateness; 0: off)",
+    )
+    p.add_argument(
+        "--safety", type=int, default=0, metavar="N", help="also measure N e-stops and N heartbeat losses on the twin"
+    )
     a = p.parse_args(argv)
-    results = [bench_robot(REPO / r, a.viewers, a.seconds, record=not a.no_record, reference_ms=a.reference_ms)
-               for r in a.robots]
+    results = [
+        bench_robot(REPO / r, a.viewers, a.seconds, record=not a.no_record, reference_ms=a.reference_ms)
+        for r in a.robots
+    ]
     safety = bench_safety(a.safety) if a.safety else None
     if a.json:
         print(json.dumps({"latency": results, "safety": safety}, indent=1))
         return 0
-    print(f"server latency, frame read -> state sent to all {a.viewers} viewers, 50 Hz telemetry, "
-          f"{'no recording' if a.no_record else 'recording to MCAP'} "
-          f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs)")
-    print(f"{'robot':16s}{'modules':>8s}{'states/s':>10s}{'p50 ms':>9s}{'p99 ms':>9s}{'max ms':>9s}"
-          f"{'age p50':>9s}{'age p99':>9s}{'cpu p50':>9s}{'cpu p99':>9s}{'wake p50':>9s}{'wake p99':>9s}")
+    print(
+        f"server latency, frame read -> state sent to all {a.viewers} viewers, 50 Hz telemetry, "
+        f"{'no recording' if a.no_record else 'recording to MCAP'} "
+        f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs)"
+    )
+    print(
+        f"{'robot':16s}{'modules':>8s}{'states/s':>10s}{'p50 ms':>9s}{'p99 ms':>9s}{'max ms':>9s}"
+        f"{'age p50':>9s}{'age p99':>9s}{'cpu p50':>9s}{'cpu p99':>9s}{'wake p50':>9s}{'wake p99':>9s}"
+    )
     ok = True
     for r in results:
         L, A, C, W = r["latency_ms"], r["age_ms"], r["cpu_ms"], r["wake_ms"]
-        print(f"{r['robot']:16s}{r['modules']:8d}{r['states_per_s']:10.1f}{L['p50']:9.3f}{L['p99']:9.3f}"
-              f"{L['max']:9.2f}{A['p50']:9.3f}{A['p99']:9.3f}{C['p50']:9.3f}{C['p99']:9.3f}"
-              f"{W['p50']:9.3f}{W['p99']:9.3f}")
+        print(
+            f"{r['robot']:16s}{r['modules']:8d}{r['states_per_s']:10.1f}{L['p50']:9.3f}{L['p99']:9.3f}"
+            f"{L['max']:9.2f}{A['p50']:9.3f}{A['p99']:9.3f}{C['p50']:9.3f}{C['p99']:9.3f}"
+            f"{W['p50']:9.3f}{W['p99']:9.3f}"
+        )
         ok &= L["p99"] <= 2.0
     print("target p99 <= 2 ms:", "met" if ok else "NOT met")
     for r in results:
         ref = r["reference_ms"]
         if ref:
-            print(f"  meanwhile on this machine ({r['robot']}): {ref['work_ms']:.1f} ms of CPU work every 20 ms took "
-                  f"p50 {ref['wall_p50']:.2f} / p99 {ref['wall_p99']:.2f} ms of wall time; its wake-ups were late by "
-                  f"p50 {ref['late_p50']:.2f} / p99 {ref['late_p99']:.2f} ms (the floor any server here shares)")
+            print(
+                f"  meanwhile on this machine ({r['robot']}): {ref['work_ms']:.1f} ms of CPU work every 20 ms took "
+                f"p50 {ref['wall_p50']:.2f} / p99 {ref['wall_p99']:.2f} ms of wall time; its wake-ups were late by "
+                f"p50 {ref['late_p50']:.2f} / p99 {ref['late_p99']:.2f} ms (the floor any server here shares)"
+            )
     if safety:
-        e1, e2, hb = (safety[k] for k in ("estop_to_firmware_ms", "estop_to_vent_state_ms",
-                                          "heartbeat_close_after_last_message_ms"))
-        print(f"e-stop (n={e1['n']}): ESTOP at the firmware p50 {e1['p50']:.1f} ms, max {e1['max']:.1f} ms; "
-              f"state with every valve venting p50 {e2['p50']:.1f} ms, max {e2['max']:.1f} ms (limit 100 ms)")
-        print(f"heartbeat loss (n={hb['n']}): CLOSE at the firmware p50 {hb['p50']:.1f} ms, max {hb['max']:.1f} ms "
-              f"after the operator's last message (limit 500 ms)")
+        e1, e2, hb = (
+            safety[k]
+            for k in ("estop_to_firmware_ms", "estop_to_vent_state_ms", "heartbeat_close_after_last_message_ms")
+        )
+        print(
+            f"e-stop (n={e1['n']}): ESTOP at the firmware p50 {e1['p50']:.1f} ms, max {e1['max']:.1f} ms; "
+            f"state with every valve venting p50 {e2['p50']:.1f} ms, max {e2['max']:.1f} ms (limit 100 ms)"
+        )
+        print(
+            f"heartbeat loss (n={hb['n']}): CLOSE at the firmware p50 {hb['p50']:.1f} ms, max {hb['max']:.1f} ms "
+            f"after the operator's last message (limit 500 ms)"
+        )
     return 0
 
 

@@ -64,7 +64,15 @@ def test_the_readme_actuator_figures_are_recovered_within_their_ranges(real):
 
 def test_the_shipped_defaults_are_this_fit(real):
     p, d = real.actuator.params, ActuatorParams()
-    for key in ("stroke_mm", "tau_in_s", "tau_out_s", "creep_fraction", "tau_creep_s", "first_cycle_offset_mm", "dead_time_s"):
+    for key in (
+        "stroke_mm",
+        "tau_in_s",
+        "tau_out_s",
+        "creep_fraction",
+        "tau_creep_s",
+        "first_cycle_offset_mm",
+        "dead_time_s",
+    ):
         assert getattr(d, key) == pytest.approx(getattr(p, key), rel=0.05), key
 
 
@@ -89,8 +97,15 @@ def test_the_plant_replays_the_real_traces_within_3_5_mm_and_the_linear_model_mi
 # --- synthetic round trip ----------------------------------------------------------------
 
 TRUE = ActuatorParams(
-    rest_length_mm=80.0, stroke_mm=36.0, tau_in_s=0.9, tau_out_s=1.5, creep_fraction=0.15,
-    tau_creep_s=3.0, first_cycle_offset_mm=9.0, dead_time_s=0.05, burst_length_mm=200.0,
+    rest_length_mm=80.0,
+    stroke_mm=36.0,
+    tau_in_s=0.9,
+    tau_out_s=1.5,
+    creep_fraction=0.15,
+    tau_creep_s=3.0,
+    first_cycle_offset_mm=9.0,
+    dead_time_s=0.05,
+    burst_length_mm=200.0,
 )
 SENSORS = SensorParams(tof_sigma_rel=0.0295, tof_outlier_prob=0.01)
 
@@ -142,7 +157,9 @@ def test_the_softtwin_csv_round_trips_through_a_file(synthetic, tmp_path):
     back = cal.load_softtwin_csv(path)
     assert back.tof_m == pytest.approx(lg.tof_m)
     assert back.t_s == pytest.approx(lg.t_s, abs=1e-4)
-    assert [(round(a, 4), v, round(d, 4)) for a, v, d in back.pulses] == [(round(a, 4), v, round(d, 4)) for a, v, d in lg.pulses]
+    assert [(round(a, 4), v, round(d, 4)) for a, v, d in back.pulses] == [
+        (round(a, 4), v, round(d, 4)) for a, v, d in lg.pulses
+    ]
     assert back.responsive and not back.issues
 
 

@@ -8,8 +8,15 @@ import numpy as np
 import pytest
 
 from softtwin import kinematics as kin
-from softtwin.control import (ActuatorModel, ClosedLoop, FillBudget, MoveStatus, PIDLoop, observation_covariance,
-                              solve_target)
+from softtwin.control import (
+    ActuatorModel,
+    ClosedLoop,
+    FillBudget,
+    MoveStatus,
+    PIDLoop,
+    observation_covariance,
+    solve_target,
+)
 from softtwin.model.actuator import ActuatorParams, Plant, Valve
 from softtwin.move import SimSession
 
@@ -550,16 +557,16 @@ def test_the_observation_covariance_shares_the_tof_error_and_sees_the_bend_sharp
             n = b - a
             block = R[a:b, a:b]
             one = np.ones(n) / math.sqrt(n)
-            assert one @ block @ one == pytest.approx(n * sigma ** 2)  # the common mode: sigma on each
+            assert one @ block @ one == pytest.approx(n * sigma**2)  # the common mode: sigma on each
             bend = np.asarray(geo.cos_a[m]) / np.linalg.norm(geo.cos_a[m])
-            assert bend @ block @ bend == pytest.approx(diff ** 2)
+            assert bend @ block @ bend == pytest.approx(diff**2)
             assert np.all(np.linalg.eigvalsh(block) > 0)
             other = R[a:b].copy()
             other[:, a:b] = 0.0
             assert not other.any()  # nothing shared with other modules
         if geo.counts[0] == 4:
             unseen = np.array([1.0, -1.0, 1.0, -1.0]) / 2  # l0 + l2 - l1 - l3
-            assert unseen @ R[:4, :4] @ unseen == pytest.approx(sigma ** 2)
+            assert unseen @ R[:4, :4] @ unseen == pytest.approx(sigma**2)
 
 
 def _loop_with_prior(robot, P, b=None):
@@ -574,7 +581,7 @@ def _loop_with_prior(robot, P, b=None):
 def _prior_after_pulses(robot, loop_R):
     """A window's anchor (1.5 x the observation's covariance) plus 5 mm pulses of unknown gain
     (sigma_g 0.2) on module 1's actuators: independent errors."""
-    P = 1.5 ** 2 * loop_R
+    P = 1.5**2 * loop_R
     P[np.diag_indices(3)] += (0.2 * 5 * MM) ** 2
     return P
 
@@ -653,14 +660,17 @@ def test_a_target_next_to_the_limits_is_reached_by_pinning_the_actuators_the_bou
     assert pinned.true_error_m < held.true_error_m
 
 
-@pytest.mark.parametrize("kwargs,match", [
-    ({"tolerance_m": 0.0}, "tolerance_m must be > 0"),
-    ({"timeout_s": -1.0}, "timeout_s must be > 0"),
-    ({"margin_m": 3 * MM}, r"margin_m must be in \[0, tolerance_m\)"),
-    ({"obs_sigma_m": 0.0}, "obs_sigma_m and obs_diff_sigma_m must be > 0"),
-    ({"obs_diff_sigma_m": -0.1 * MM}, "obs_sigma_m and obs_diff_sigma_m must be > 0"),
-    ({"limit_sigmas": -1.0}, "limit_sigmas must be >= 0"),
-])
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        ({"tolerance_m": 0.0}, "tolerance_m must be > 0"),
+        ({"timeout_s": -1.0}, "timeout_s must be > 0"),
+        ({"margin_m": 3 * MM}, r"margin_m must be in \[0, tolerance_m\)"),
+        ({"obs_sigma_m": 0.0}, "obs_sigma_m and obs_diff_sigma_m must be > 0"),
+        ({"obs_diff_sigma_m": -0.1 * MM}, "obs_sigma_m and obs_diff_sigma_m must be > 0"),
+        ({"limit_sigmas": -1.0}, "limit_sigmas must be >= 0"),
+    ],
+)
 def test_the_loop_refuses_parameters_that_make_no_sense(robot, kwargs, match):
     with pytest.raises(ValueError, match=match):
         ClosedLoop(robot, _Recorder(), **kwargs)
@@ -678,7 +688,7 @@ def _fill_window(loop, j, d, nu, t):
 def test_the_learned_gain_converges_to_a_stronger_actuators_and_grows_sure(robot):
     """Fills of 8 mm on an actuator 10 % stronger than the model (noise-free windows): the gain
     goes to 1.1, and its variance shrinks to the floor the process noise keeps."""
-    loop = _loop_with_prior(robot, 1.5 ** 2 * observation_covariance(kin.Geometry.of(robot), 1.0 * MM, 0.1 * MM))
+    loop = _loop_with_prior(robot, 1.5**2 * observation_covariance(kin.Geometry.of(robot), 1.0 * MM, 0.1 * MM))
     var = [loop.gain_var[0, 0]]
     for k in range(12):
         d = 8 * MM
@@ -694,9 +704,9 @@ def test_one_noisy_window_moves_a_well_known_gain_less_than_a_new_one(robot):
     from six windows much less than a gain never measured: the secant update moved both alike,
     which left a nominal actuator's gain at 1.16 (benchmark seed 73)."""
     R = observation_covariance(kin.Geometry.of(robot), 1.0 * MM, 0.1 * MM)
-    fresh = _loop_with_prior(robot, 1.5 ** 2 * R)
+    fresh = _loop_with_prior(robot, 1.5**2 * R)
     _fill_window(fresh, 0, 8 * MM, 0.8 * MM, 1.0)
-    learned = _loop_with_prior(robot, 1.5 ** 2 * R)
+    learned = _loop_with_prior(robot, 1.5**2 * R)
     for k in range(6):
         _fill_window(learned, 0, 8 * MM, 0.0, 1.0 + k)
     g0 = learned.gain[0, 0]

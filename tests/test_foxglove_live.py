@@ -70,9 +70,17 @@ def test_a_client_gets_every_channel_advertised_and_a_subscribed_message(live, r
         assert channels["/scene"]["schemaName"] == "foxglove.SceneUpdate"
         assert channels["/tf"]["schemaName"] == "foxglove.FrameTransforms"
         assert channels["/sensors"]["encoding"] == "json"
-        ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-            {"id": 7, "channelId": channels["/sensors"]["id"]},
-            {"id": 8, "channelId": channels["/scene"]["id"]}]}))
+        ws.send(
+            json.dumps(
+                {
+                    "op": "subscribe",
+                    "subscriptions": [
+                        {"id": 7, "channelId": channels["/sensors"]["id"]},
+                        {"id": 8, "channelId": channels["/scene"]["id"]},
+                    ],
+                }
+            )
+        )
         got = {}
         deadline = time.monotonic() + 5
         while len(got) < 2 and time.monotonic() < deadline:

@@ -3,7 +3,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from softtwin import kinematics as kin
 from softtwin.robot import load_robot, parse_robot
@@ -205,7 +206,10 @@ def test_one_sample_models_equal_the_vectorised_ones(robot_file):
     M = geo.n_modules
     for _ in range(20):
         h, roll, pitch = rng.uniform(0.045, 0.06, M), rng.uniform(-0.3, 0.3, M), rng.uniform(-0.3, 0.3, M)
-        for one, many in ((kin.cc_from_sensors_1, kin.cc_from_sensors), (kin.rigid_from_sensors_1, kin.rigid_from_sensors)):
+        for one, many in (
+            (kin.cc_from_sensors_1, kin.cc_from_sensors),
+            (kin.rigid_from_sensors_1, kin.rigid_from_sensors),
+        ):
             a, b = one(geo, h, roll, pitch), many(geo, h, roll, pitch)
             for field in ("p_lower", "R_lower", "p_upper", "R_upper", "p_tip", "lengths"):
                 assert np.allclose(getattr(a, field), getattr(b, field), atol=1e-12), field

@@ -42,7 +42,9 @@ def test_every_case_chains_its_platforms_as_docs_design_says():
                 assert np.allclose(R @ R.T, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(R), 1.0)
                 assert np.allclose(R[:, 2], n, atol=1e-12)
                 if i + 1 < len(ups):
-                    assert np.allclose(lower[i + 1], np.array(p["position_mm"]) + mods[i]["platform_height_mm"] * n, atol=1e-8)
+                    assert np.allclose(
+                        lower[i + 1], np.array(p["position_mm"]) + mods[i]["platform_height_mm"] * n, atol=1e-8
+                    )
             end = ups[-1]
             assert np.allclose(c["tip_mm"], np.array(end["position_mm"]) + tool * np.array(end["normal"]), atol=1e-8)
 

@@ -189,12 +189,15 @@ def test_a_1_23_export_with_timecode_metres_euler_and_first_cell_labels_is_read(
     assert np.allclose(m.position[1], [1.5, 2, 3]) and np.isnan(m.position[2]).all()
 
 
-@pytest.mark.parametrize("text, what", [
-    ("t_s,x\n1,2\n", "Format Version"),
-    ("Format Version,1.23,Length Units,Furlongs\n\nFrame,Time (Seconds),X\n", "Length Units"),
-    (VARIANT.replace("0.020000", "0.005000"), "time does not increase"),
-    (VARIANT.replace("0.12,0.2", "0.12,abc"), "not a number"),
-])
+@pytest.mark.parametrize(
+    "text, what",
+    [
+        ("t_s,x\n1,2\n", "Format Version"),
+        ("Format Version,1.23,Length Units,Furlongs\n\nFrame,Time (Seconds),X\n", "Length Units"),
+        (VARIANT.replace("0.020000", "0.005000"), "time does not increase"),
+        (VARIANT.replace("0.12,0.2", "0.12,abc"), "not a number"),
+    ],
+)
 def test_a_broken_export_is_refused_with_the_reason(text, what):
     with pytest.raises(MocapError, match=what):
         mocap.parse_motive_csv(text, "broken.csv")

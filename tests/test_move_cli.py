@@ -48,7 +48,9 @@ def test_move_exits_1_when_the_target_is_unreachable(capsys):
 
 
 def test_move_exits_1_on_a_time_out(capsys):
-    code = main(["move", "--sim", f"--target-mm={_target_mm([58, 47, 50, 57, 49, 52])}", "--timeout-s", "0.2", "--json"])
+    code = main(
+        ["move", "--sim", f"--target-mm={_target_mm([58, 47, 50, 57, 49, 52])}", "--timeout-s", "0.2", "--json"]
+    )
     out = json.loads(capsys.readouterr().out)
     assert code == 1 and out["reached"] is False
     assert out["mode"] == "timeout" and "after 0.2 s" in out["reason"]  # why it ended

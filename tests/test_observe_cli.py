@@ -5,7 +5,6 @@ import pytest
 
 from softtwin.cli import main
 from softtwin.sensorlog import LogError, format_sensor_csv, parse_sensor_csv, pose_header
-
 from test_observers import noisy_log
 
 ROBOTS = Path(__file__).resolve().parents[1] / "robots"
@@ -58,7 +57,10 @@ def test_positions_are_left_empty_until_their_sensors_have_reported(tmp_path, ca
         (HEADER + "\n0,50,0,0,50,0,0\n0.1,5O,0,0,50,0,0\n", r"s.csv:3: column m1_tof_mm: not a number: '5O'"),
         (HEADER + "\n0,50,0,0,50,0,0\n0.1,50,nan,0,50,0,0\n", r"s.csv:3: column m1_roll_deg: not a finite number"),
         (HEADER + "\n0,50,0,0,50,0,inf\n", r"s.csv:2: column m2_pitch_deg: not a finite number"),
-        (HEADER + "\n0,50,0,0,50,0,0\n0.2,50,0,0,50,0,0\n0.1,50,0,0,50,0,0\n", r"s.csv:4: column t_s: time goes backwards"),
+        (
+            HEADER + "\n0,50,0,0,50,0,0\n0.2,50,0,0,50,0,0\n0.1,50,0,0,50,0,0\n",
+            r"s.csv:4: column t_s: time goes backwards",
+        ),
         (HEADER + "\n0,50,0,0,50,0\n", r"s.csv:2: expected 7 cells, got 6"),
         (HEADER + "\n,50,0,0,50,0,0\n", r"s.csv:2: column t_s: the time must not be empty"),
         (HEADER + "\n0,50,0,0,50,0,0\n\n0.2,50,0,0,50,0,0\n", r"s.csv:3: empty line"),
@@ -98,7 +100,7 @@ def test_fast_and_slow_parsers_agree(tmp_path, peter):
 
 
 def test_every_subcommand_has_help(capsys):
-    from softtwin.cli import _register_extras, _EXTRA_COMMANDS, build_parser
+    from softtwin.cli import _EXTRA_COMMANDS, _register_extras, build_parser
 
     _EXTRA_COMMANDS[:] = _register_extras()
     sub = next(a for a in build_parser()._actions if a.__class__.__name__ == "_SubParsersAction")

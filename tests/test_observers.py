@@ -69,7 +69,9 @@ def test_default_observer_is_exact_on_noise_free_constant_curvature_input(peter)
     L = lo + np.array([0.1, 0.9, 0.5, 0.8, 0.2, 0.3]) * (hi - lo)
     truth = kin.fk_lengths(geo, L)
     tof, roll, pitch = kin.sensor_readings(geo, truth)
-    pose, _ = make_observer("cc", peter).observe(np.arange(5) / 7, np.tile(tof, (5, 1)), np.tile(roll, (5, 1)), np.tile(pitch, (5, 1)))
+    pose, _ = make_observer("cc", peter).observe(
+        np.arange(5) / 7, np.tile(tof, (5, 1)), np.tile(roll, (5, 1)), np.tile(pitch, (5, 1))
+    )
     assert np.allclose(pose.p_tip[-1], truth.p_tip, atol=1e-9)
 
 
@@ -136,7 +138,7 @@ def test_priming_the_chain_module_by_module_changes_no_estimate(name, tare_s):
         assert np.array_equal(a.pose.p_upper, b.pose.p_upper, equal_nan=True)
         assert np.array_equal(a.pose.p_tip, b.pose.p_tip, equal_nan=True)
         assert np.array_equal(a.pose.lengths, b.pose.lengths, equal_nan=True)
-    settled = left[int(1.5 / 0.01):]  # after the tare window
+    settled = left[int(1.5 / 0.01) :]  # after the tare window
     assert np.median(settled) == 1  # the cycle's last frame: one module's work
 
 
@@ -145,8 +147,10 @@ def test_the_incremental_chain_recomputes_from_the_lowest_changed_module(peter):
     geo = kin.Geometry.of(robot)
     rng = np.random.default_rng(5)
     chain = kin.Chain1(geo, kin.cc_local_1)
-    rows = [(0.05 + 0.003 * rng.standard_normal(), 0.1 * rng.standard_normal(), 0.1 * rng.standard_normal())
-            for _ in range(geo.n_modules)]
+    rows = [
+        (0.05 + 0.003 * rng.standard_normal(), 0.1 * rng.standard_normal(), 0.1 * rng.standard_normal())
+        for _ in range(geo.n_modules)
+    ]
     assert chain.run(rows) == geo.n_modules and chain.run(rows) == 0
     for k in (6, 0, 8, 3):
         rows[k] = (rows[k][0] + 1e-4, rows[k][1], rows[k][2])

@@ -190,7 +190,9 @@ def test_no_byte_soup_crashes_any_parser(tmp_path, blob):
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(
     st.lists(
-        st.tuples(st.floats(0, 100), st.floats(0, 100), st.sampled_from(["", "x", "0", "500", "-500"]), st.integers(0, 9000)),
+        st.tuples(
+            st.floats(0, 100), st.floats(0, 100), st.sampled_from(["", "x", "0", "500", "-500"]), st.integers(0, 9000)
+        ),
         max_size=40,
     )
 )

@@ -45,7 +45,10 @@ def test_to_dict_round_trips():
         (("actuators = 3", "actuators = 2"), r"bad.toml: modules\[0\].actuators: a module needs at least 3"),
         (("actuators = 3", 'actuators = "3"'), r"modules\[0\].actuators: must be an integer"),
         (("actuators = 3", "actuators = 3.0"), r"modules\[0\].actuators: must be an integer"),
-        (("length_max_mm = 60.0", "length_max_mm = 40.0"), r"length_max_mm: must be greater than length_min_mm \(46.0\)"),
+        (
+            ("length_max_mm = 60.0", "length_max_mm = 40.0"),
+            r"length_max_mm: must be greater than length_min_mm \(46.0\)",
+        ),
         (("length_max_mm = 60.0", "length_max_mm = 46.0"), r"length_max_mm: must be greater"),
         (("radius_mm = 30.0", 'radius_mm = "big"'), r"radius_mm: must be a number, got str"),
         (("radius_mm = 30.0", "radius_mm = -1.0"), r"radius_mm: must be > 0"),
@@ -58,10 +61,20 @@ def test_to_dict_round_trips():
         (("[[modules]]", "[actuator]\nstroke = 3\n[[modules]]"), r"actuator.stroke: unknown key"),
         (("[[modules]]", "[sensors]\ntof_sigma_rel = true\n[[modules]]"), r"sensors.tof_sigma_rel: must be a number"),
         (("[[modules]]", "[actuator]\ntau_in_s = -1.0\n[[modules]]"), r"bad.toml: actuator.tau_in_s: must be > 0"),
-        (("length_max_mm = 60.0", "length_max_mm = 95.0"), r"modules\[0\].length_max_mm: must be below the actuators' burst length \(actuator.burst_length_mm = 90.0\)"),
+        (
+            ("length_max_mm = 60.0", "length_max_mm = 95.0"),
+            r"modules\[0\].length_max_mm: must be below the actuators' burst length \(actuator.burst_length_mm = "
+            r"90.0\)",
+        ),
         (("[[modules]]", "[[modules]"), r"bad.toml: not valid TOML"),
-        (("radius_mm = 30.0", "radius_mm = 1e-300"), r"modules\[0\].radius_mm: 1e-300 mm is outside the sane range 1..1000 mm"),
-        (("platform_height_mm = 5.0", "platform_height_mm = 1e299"), r"platform_height_mm: 1e\+299 mm is outside the sane range"),
+        (
+            ("radius_mm = 30.0", "radius_mm = 1e-300"),
+            r"modules\[0\].radius_mm: 1e-300 mm is outside the sane range 1..1000 mm",
+        ),
+        (
+            ("platform_height_mm = 5.0", "platform_height_mm = 1e299"),
+            r"platform_height_mm: 1e\+299 mm is outside the sane range",
+        ),
     ],
 )
 def test_bad_descriptions_are_refused_with_file_key_and_reason(edit, match):
@@ -88,7 +101,7 @@ def test_parameter_tables_fill_in_defaults():
 
 def test_an_integer_too_large_for_a_float_is_refused_by_name():
     data = parse_robot(GOOD, "good.toml").to_dict()
-    data["modules"][0]["length_max_mm"] = 10 ** 400
+    data["modules"][0]["length_max_mm"] = 10**400
     with pytest.raises(RobotError, match=r"modules\[0\].length_max_mm: must be finite, got an integer of 401 digits"):
         robot_from_dict(data, "api")
 

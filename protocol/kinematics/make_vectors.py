@@ -44,7 +44,15 @@ VERSION = 1
 TOLERANCE_MM = 1e-6
 #: how far a regenerated file may differ from the committed one and still be up to date [mm]
 CHECK_TOLERANCE_MM = 1e-8
-MODULE_KEYS = ("actuators", "radius_mm", "platform_height_mm", "length_min_mm", "length_max_mm", "tof_offset_mm", "imu_frame")
+MODULE_KEYS = (
+    "actuators",
+    "radius_mm",
+    "platform_height_mm",
+    "length_min_mm",
+    "length_max_mm",
+    "tof_offset_mm",
+    "imu_frame",
+)
 
 SCHEMA = (
     "Forward-kinematics test vectors of the constant-curvature model (docs/design.md), computed by "
@@ -96,19 +104,29 @@ def length_cases(desc: dict) -> list[tuple[str, list[float]]]:
     mods = desc["modules"]
 
     def each(f) -> list[float]:
-        return [round(f(i, j, m["length_min_mm"], m["length_max_mm"]), 3) for i, m in enumerate(mods) for j in range(m["actuators"])]
+        return [
+            round(f(i, j, m["length_min_mm"], m["length_max_mm"]), 3)
+            for i, m in enumerate(mods)
+            for j in range(m["actuators"])
+        ]
 
     mid = lambda lo, hi: 0.5 * (lo + hi)  # noqa: E731
     return [
         ("rest (every actuator at mid-range)", each(lambda i, j, lo, hi: mid(lo, hi))),
         ("every actuator at length_min_mm", each(lambda i, j, lo, hi: lo)),
         ("every actuator at length_max_mm", each(lambda i, j, lo, hi: hi)),
-        ("actuator 0 of every module at length_max_mm, the others at length_min_mm",
-         each(lambda i, j, lo, hi: hi if j == 0 else lo)),
-        ("module i: actuator (i mod n) long, the opposite side short",
-         each(lambda i, j, lo, hi: hi if j == i % mods[i]["actuators"] else lo + 0.25 * (hi - lo))),
-        ("nearly straight: rest, actuator 0 of module 1 0.001 mm longer (bend below 1e-4 rad)",
-         each(lambda i, j, lo, hi: mid(lo, hi) + (0.001 if i == j == 0 else 0.0))),
+        (
+            "actuator 0 of every module at length_max_mm, the others at length_min_mm",
+            each(lambda i, j, lo, hi: hi if j == 0 else lo),
+        ),
+        (
+            "module i: actuator (i mod n) long, the opposite side short",
+            each(lambda i, j, lo, hi: hi if j == i % mods[i]["actuators"] else lo + 0.25 * (hi - lo)),
+        ),
+        (
+            "nearly straight: rest, actuator 0 of module 1 0.001 mm longer (bend below 1e-4 rad)",
+            each(lambda i, j, lo, hi: mid(lo, hi) + (0.001 if i == j == 0 else 0.0)),
+        ),
         ("spread A", each(lambda i, j, lo, hi: lo + (hi - lo) * _frac(0.6180339887 * (i + 1) + 0.4142135623 * j))),
         ("spread B", each(lambda i, j, lo, hi: lo + (hi - lo) * _frac(0.7548776662 * (3 * i + j + 1)))),
     ]
@@ -130,17 +148,22 @@ def robot_vectors(source: str, desc: dict) -> dict:
     pose = kin.fk_lengths(geo, lengths)
     out = []
     for c, (name, l_mm) in enumerate(cases):
-        out.append({
-            "name": name,
-            "lengths_mm": l_mm,
-            "lower_mm": [_mm(pose.p_lower[c, i]) for i in range(geo.n_modules)],
-            "platforms": [
-                {"position_mm": _mm(pose.p_upper[c, i]), "normal": _dir(pose.R_upper[c, i][:, 2]),
-                 "rotation": [_dir(row) for row in pose.R_upper[c, i]]}
-                for i in range(geo.n_modules)
-            ],
-            "tip_mm": _mm(pose.p_tip[c]),
-        })
+        out.append(
+            {
+                "name": name,
+                "lengths_mm": l_mm,
+                "lower_mm": [_mm(pose.p_lower[c, i]) for i in range(geo.n_modules)],
+                "platforms": [
+                    {
+                        "position_mm": _mm(pose.p_upper[c, i]),
+                        "normal": _dir(pose.R_upper[c, i][:, 2]),
+                        "rotation": [_dir(row) for row in pose.R_upper[c, i]],
+                    }
+                    for i in range(geo.n_modules)
+                ],
+                "tip_mm": _mm(pose.p_tip[c]),
+            }
+        )
     return {"name": desc["name"], "source": source, "robot": desc, "cases": out}
 
 

@@ -14,8 +14,8 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-MAX_LINE = 255      # bytes of a line, CR and LF included (README.md)
-MAX_FIELD = 160     # characters of a field
+MAX_LINE = 255  # bytes of a line, CR and LF included (README.md)
+MAX_FIELD = 160  # characters of a field
 
 SCHEMA = (
     "Shared vectors of softtwin serial protocol v1 (README.md). Top level: 'schema' (this text), "
@@ -123,18 +123,33 @@ def flip(line: bytes, index: int, bit: int) -> bytes:
 
 # --------------------------------------------------------------------------- framing
 
+
 def framing() -> list[dict]:
     v: list[dict] = []
 
     def ok(name: str, body: str, end: bytes = b"\n") -> None:
         parts = body.split(" ")
-        v.append(with_bytes({"name": name, "valid": True, "reason": "", "verb": parts[0],
-                             "seq": int(parts[1]), "fields": " ".join(parts[2:]),
-                             "nfields": len(parts) - 2}, seal(body, end)))
+        v.append(
+            with_bytes(
+                {
+                    "name": name,
+                    "valid": True,
+                    "reason": "",
+                    "verb": parts[0],
+                    "seq": int(parts[1]),
+                    "fields": " ".join(parts[2:]),
+                    "nfields": len(parts) - 2,
+                },
+                seal(body, end),
+            )
+        )
 
     def bad(name: str, line: bytes, reason: str) -> None:
-        v.append(with_bytes({"name": name, "valid": False, "reason": reason, "verb": "",
-                             "seq": 0, "fields": "", "nfields": 0}, line))
+        v.append(
+            with_bytes(
+                {"name": name, "valid": False, "reason": reason, "verb": "", "seq": 0, "fields": "", "nfields": 0}, line
+            )
+        )
 
     # valid frames of every verb, both directions
     ok("host_hello", "HELLO 0")
@@ -171,8 +186,8 @@ def framing() -> list[dict]:
     bad("256_bytes_with_crlf", seal(sized(MAX_LINE + 1, b"\r\n"), b"\r\n"), "TOO_LONG")
     bad("300_bytes_garbage", b"\x00\xff" * 100 + b"x" * 99 + b"\n", "TOO_LONG")
     # corrupted: one flipped bit
-    bad("flipped_bit_in_value", flip(inf, 12, 0), "BAD_CHECKSUM")   # 500 -> 501
-    bad("flipped_bit_in_module", flip(inf, 6, 1), "BAD_CHECKSUM")   # 1 -> 3
+    bad("flipped_bit_in_value", flip(inf, 12, 0), "BAD_CHECKSUM")  # 500 -> 501
+    bad("flipped_bit_in_module", flip(inf, 6, 1), "BAD_CHECKSUM")  # 1 -> 3
     bad("flipped_bit_in_checksum", flip_checksum(inf), "BAD_CHECKSUM")
     bad("flipped_high_bit", flip(inf, 4, 7), "NON_PRINTABLE")
     bad("flipped_bit_makes_star_a_plus", flip(inf, 13, 0), "NO_CHECKSUM")
@@ -181,8 +196,7 @@ def framing() -> list[dict]:
     bad("checksum_of_other_frame", b"HB 2" + seal("HB 1")[4:], "BAD_CHECKSUM")
     # checksum format
     lower = seal("INF 2 1 0 500").decode()
-    bad("lower_case_checksum", lower.replace(lower[-5:-1], lower[-5:-1].lower()).encode(),
-        "BAD_CHECKSUM_FORMAT")
+    bad("lower_case_checksum", lower.replace(lower[-5:-1], lower[-5:-1].lower()).encode(), "BAD_CHECKSUM_FORMAT")
     assert any(c.isalpha() for c in lower[-5:-1]), lower
     bad("checksum_3_digits", inf[:-2] + b"\n", "BAD_CHECKSUM_FORMAT")
     bad("checksum_5_digits", inf[:-1] + b"0\n", "BAD_CHECKSUM_FORMAT")
@@ -223,6 +237,7 @@ def framing() -> list[dict]:
 
 
 # --------------------------------------------------------------------------- commands
+
 
 def commands() -> list[dict]:
     v: list[dict] = []
@@ -319,16 +334,15 @@ def commands() -> list[dict]:
 
 # --------------------------------------------------------------------------- sessions
 
+
 def sessions() -> list[dict]:
     v: list[dict] = []
     steps: dict[str, int] = {}
 
-    def s(session: str, body: str | bytes, expect: str, executed: bool,
-          sealed: bool = True) -> None:
+    def s(session: str, body: str | bytes, expect: str, executed: bool, sealed: bool = True) -> None:
         steps[session] = steps.get(session, 0) + 1
         line = seal(body) if sealed else body
-        v.append(with_bytes({"session": session, "step": steps[session], "expect": expect,
-                             "executed": executed}, line))
+        v.append(with_bytes({"session": session, "step": steps[session], "expect": expect, "executed": executed}, line))
 
     s("no_hello_yet", "INF 1 1 0 500", "NAK STALE", False)
     s("no_hello_yet", "CLOSE 2", "NAK STALE", False)
@@ -368,8 +382,7 @@ def sessions() -> list[dict]:
     s("hello_restarts_window", "INF 6 1 0 500", "ACK", True)
 
     s("dropped_line_does_not_consume_seq", "HELLO 0", "VER", True)
-    s("dropped_line_does_not_consume_seq", flip(seal("INF 1 1 0 500"), 12, 0), "DROP", False,
-      sealed=False)
+    s("dropped_line_does_not_consume_seq", flip(seal("INF 1 1 0 500"), 12, 0), "DROP", False, sealed=False)
     s("dropped_line_does_not_consume_seq", "INF 1 1 0 500", "ACK", True)
     s("dropped_line_does_not_consume_seq", "INF 1 1 0 500", "ACK", False)
 
@@ -382,13 +395,13 @@ def sessions() -> list[dict]:
 
 # --------------------------------------------------------------------------- streams
 
+
 def streams() -> list[dict]:
     v: list[dict] = []
     hb1, hb2, inf3 = seal("HB 1"), seal("HB 2"), seal("INF 3 1 0 500")
 
     def st(name: str, data: bytes, valid: int, dropped: int, verbs: str) -> None:
-        v.append(with_bytes({"name": name, "valid": valid, "dropped": dropped, "verbs": verbs},
-                            data, "stream"))
+        v.append(with_bytes({"name": name, "valid": valid, "dropped": dropped, "verbs": verbs}, data, "stream"))
 
     st("two_frames", hb1 + inf3, 2, 0, "HB,INF")
     st("garbage_between_frames", hb1 + b"garbage\n" + b"%%%\n" + inf3, 2, 2, "HB,INF")
@@ -397,11 +410,8 @@ def streams() -> list[dict]:
     st("nul_and_ff_between_frames", hb1 + b"\x00\x00\xff\xfe\n" + inf3, 2, 1, "HB,INF")
     st("invalid_utf8_between_frames", hb1 + b"\xc3\x28\xa0\xa1 x\n" + hb2, 2, 1, "HB,HB")
     st("line_4096_bytes_between_frames", hb1 + b"A" * 4095 + b"\n" + hb2, 2, 1, "HB,HB")
-    st("line_4096_nul_bytes_between_frames", hb1 + b"\x00" * 4095 + b"\n" + hb2, 2, 1,
-       "HB,HB")
-    st("oversized_valid_looking_frame",
-       hb1 + seal("XY 1 " + "a" * MAX_FIELD + " " + "b" * 100) + hb2,
-       2, 1, "HB,HB")
+    st("line_4096_nul_bytes_between_frames", hb1 + b"\x00" * 4095 + b"\n" + hb2, 2, 1, "HB,HB")
+    st("oversized_valid_looking_frame", hb1 + seal("XY 1 " + "a" * MAX_FIELD + " " + "b" * 100) + hb2, 2, 1, "HB,HB")
     st("exactly_255_bytes_kept", seal(sized(MAX_LINE)) + hb1, 2, 0, "ABCDE,HB")
     st("256_bytes_dropped", seal(sized(MAX_LINE + 1)) + hb1, 1, 1, "HB")
     st("crlf_frames", seal("HB 1", b"\r\n") + seal("INF 3 1 0 500", b"\r\n"), 2, 0, "HB,INF")
@@ -411,6 +421,7 @@ def streams() -> list[dict]:
 
 
 # --------------------------------------------------------------------------- telemetry
+
 
 def telemetry() -> list[dict]:
     v: list[dict] = []
@@ -467,8 +478,7 @@ def build() -> dict:
         "crc": [
             {"data": "123456789", "data_hex": b"123456789".hex().upper(), "crc": "29B1"},
             {"data": "", "data_hex": "", "crc": "%04X" % crc16(b"")},
-            {"data": "HELLO 0", "data_hex": b"HELLO 0".hex().upper(),
-             "crc": "%04X" % crc16(b"HELLO 0")},
+            {"data": "HELLO 0", "data_hex": b"HELLO 0".hex().upper(), "crc": "%04X" % crc16(b"HELLO 0")},
             {"data_hex": "00FF80", "crc": "%04X" % crc16(b"\x00\xff\x80")},
         ],
         "framing": framing(),

@@ -55,9 +55,9 @@ import csv
 import io
 import math
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -276,7 +276,8 @@ def _check_responsive(pl: PreparedLog, sigma_rel: float) -> None:
         pl.fit &= pl.t_s < cut
         pl.notes.append(
             f"unexplained jump of {(_median3(pl.tof_m)[i + 3] - _median3(pl.tof_m)[i]) * 1e3:+.0f} mm at "
-            f"{pl.t_s[i]:.1f} s with every valve closed (an unlogged push?): readings from {cut:.1f} s on not used for the actuator"
+            f"{pl.t_s[i]:.1f} s with every valve closed (an unlogged push?): readings from {cut:.1f} s on not used "
+            "for the actuator"
         )
 
 
@@ -354,7 +355,11 @@ def load_softtwin_csv(path: str | Path, sigma_rel: float = 0.029) -> PreparedLog
         except ValueError:
             issues.append(LineIssue(n, raw[:80], "non-numeric cell"))
             continue
-        if not math.isfinite(t) or (z is not None and not math.isfinite(z)) or (vf is not None and not math.isfinite(vf)):
+        if (
+            not math.isfinite(t)
+            or (z is not None and not math.isfinite(z))
+            or (vf is not None and not math.isfinite(vf))
+        ):
             issues.append(LineIssue(n, raw[:80], "non-finite value"))
             continue
         v = int(vf) if vf is not None and vf == int(vf) else (None if vf is None else 99)
@@ -620,7 +625,13 @@ def fit_vents(logs: Sequence[PreparedLog], sigma_rel: float) -> dict:
             if m.sum() >= 8 and (lg.t_s[m] > t0 + 0.5).sum() >= 5:
                 segs.append((lg.name, lg.t_s[m] - t0, lg.tof_m[m] * 1e3))
     if not segs:
-        return {"tau_out_s": float("nan"), "tau_out_se_s": float("nan"), "dead_time_s": float("nan"), "n_vents": 0, "per_log": {}}
+        return {
+            "tau_out_s": float("nan"),
+            "tau_out_se_s": float("nan"),
+            "dead_time_s": float("nan"),
+            "n_vents": 0,
+            "per_log": {},
+        }
 
     def solve(sub):
         # variable projection: for a given (tau, dead) each vent's A, B are linear
@@ -756,7 +767,10 @@ class ActuatorFit:
 
 def _model_mm(base: ActuatorParams, names, Q: np.ndarray, lg: PreparedLog, t: np.ndarray) -> np.ndarray:
     """Plant lengths above rest (rest = 0) for parameter rows Q (p, len(names)) -> (k, p) [mm]."""
-    ps = [replace(base, rest_length_mm=1.0, burst_length_mm=_NO_BURST, **{n: float(v) for n, v in zip(names, row)}) for row in Q]
+    ps = [
+        replace(base, rest_length_mm=1.0, burst_length_mm=_NO_BURST, **{n: float(v) for n, v in zip(names, row)})
+        for row in Q
+    ]
     L, _ = replay(ps, lg.pulses, t)
     return L * 1e3 - 1.0
 
@@ -896,8 +910,15 @@ def fit_actuator(
             ranges[n] = (min(vals), max(vals))
     rest_tof = float(np.mean(rests))
     params = replace(joint, rest_length_mm=round(rest_tof - tof_offset_mm, 2))
-    params = replace(params, burst_length_mm=max(params.burst_length_mm, params.rest_length_mm + (base.burst_length_mm - base.rest_length_mm)))
-    return ActuatorFit(params=params, stderr=stderr, rest_mm=rest_mm, per_log=per, ranges=ranges, rms_mm=rms, vents=vents)
+    params = replace(
+        params,
+        burst_length_mm=max(
+            params.burst_length_mm, params.rest_length_mm + (base.burst_length_mm - base.rest_length_mm)
+        ),
+    )
+    return ActuatorFit(
+        params=params, stderr=stderr, rest_mm=rest_mm, per_log=per, ranges=ranges, rms_mm=rms, vents=vents
+    )
 
 
 def replay_log(params: ActuatorParams, lg: PreparedLog, rest_mm: float) -> np.ndarray:
@@ -966,7 +987,11 @@ def compare_models(fit: ActuatorFit, logs: Sequence[PreparedLog]) -> dict:
 
 
 def protocol_pulses(
-    fills_s: Sequence[float], t0_s: float = 8.0, hold_s: float = 4.5, vent_ratio: float = VENT_RATIO, rest_s: float = 1.5
+    fills_s: Sequence[float],
+    t0_s: float = 8.0,
+    hold_s: float = 4.5,
+    vent_ratio: float = VENT_RATIO,
+    rest_s: float = 1.5,
 ) -> list[tuple[float, int, float]]:
     """The upstream protocol: fill N, hold, vent ``vent_ratio`` N (3.5 N), rest; for each N in ``fills_s``.
 
@@ -1149,15 +1174,23 @@ def format_toml(cal: Calibration) -> str:
         for k, v in p.to_table().items():
             c = comments.get(k, "")
             if k in a.stderr:
-                c = f"+- {_fmt(a.stderr[k])}" + (f", per log {_fmt(a.ranges[k][0])}-{_fmt(a.ranges[k][1])}" if k in a.ranges else "")
+                c = f"+- {_fmt(a.stderr[k])}" + (
+                    f", per log {_fmt(a.ranges[k][0])}-{_fmt(a.ranges[k][1])}" if k in a.ranges else ""
+                )
                 lo, hi = _BOUNDS.get(k, (-math.inf, math.inf))
                 if v <= lo * 1.01 or v >= hi * 0.99 or a.stderr[k] > 0.5 * abs(v):
                     c += "; NOT DETERMINED by these logs (hold it with --fix)"
             if k == "tau_out_s" and a.vents.get("n_vents"):
-                c += f"; bare exponentials on the {a.vents['n_vents']} vents alone: {_fmt(a.vents['tau_out_s'])} +- {_fmt(a.vents['tau_out_se_s'])}"
+                c += (
+                    f"; bare exponentials on the {a.vents['n_vents']} vents alone: {_fmt(a.vents['tau_out_s'])} +- "
+                    f"{_fmt(a.vents['tau_out_se_s'])}"
+                )
             if k == "tau_in_s" and cal.fills and cal.fills.get("n"):
                 f = cal.fills
-                c = f"camera fill shapes ({f['n']} fills, {_fmt(f['tau_in_range_s'][0])}-{_fmt(f['tau_in_range_s'][1])})"
+                c = (
+                    f"camera fill shapes ({f['n']} fills, "
+                    f"{_fmt(f['tau_in_range_s'][0])}-{_fmt(f['tau_in_range_s'][1])})"
+                )
                 if cal.tof_only_tau_in:
                     c += f"; TOF alone {_fmt(cal.tof_only_tau_in[0])} +- {_fmt(cal.tof_only_tau_in[1])}"
             out.append(f"{k} = {_fmt(v)}" + (f"  # {c}" if c else ""))
@@ -1178,8 +1211,10 @@ def format_toml(cal: Calibration) -> str:
     per = ", ".join(f"{v:.4f}" for v in t.sigma_rel_per_log.values())
     out.append(f"tof_sigma_rel = {s.tof_sigma_rel:.4f}  # at rest, {t.n_rest} readings; per log {per}")
     out.append(
-        f"tof_outlier_prob = {s.tof_outlier_prob:.4f}  # 3-5 sigma outliers while moving: {t.outlier_excess_moving * 100:+.2f} "
-        f"+- {t.outlier_prob_se * 100:.2f} % ({t.n_moving} readings; valves closed {t.outlier_excess_still * 100:+.2f} %), "
+        f"tof_outlier_prob = {s.tof_outlier_prob:.4f}  # 3-5 sigma outliers while moving: "
+        f"{t.outlier_excess_moving * 100:+.2f} "
+        f"+- {t.outlier_prob_se * 100:.2f} % ({t.n_moving} readings; valves closed "
+        f"{t.outlier_excess_still * 100:+.2f} %), "
         f"kurtosis {t.kurtosis_moving:.2f}"
     )
     for k in ("tof_max_range_mm", "tof_stale_readings", "imu_rate_hz", "imu_sigma_deg", "imu_bias_deg"):
@@ -1226,7 +1261,14 @@ def plot_calibration(c: Calibration, prefix: str | Path, cameras: Sequence[Camer
             cmp = c.comparison.get(lg.name, {})
             if lg.cumulative_inflation_s is not None and cmp:
                 lin = linear_model_mm(lg.cumulative_inflation_s, cmp["measured_rest_mm"])
-                ax.step(t, lin, where="post", color="tab:orange", lw=1.2, label=f"upstream linear ({cmp['linear_measured_rest_mm']:.1f} mm RMS)")
+                ax.step(
+                    t,
+                    lin,
+                    where="post",
+                    color="tab:orange",
+                    lw=1.2,
+                    label=f"upstream linear ({cmp['linear_measured_rest_mm']:.1f} mm RMS)",
+                )
             m = lg.fit
             ax.plot(t[m], plant[m], color="tab:blue", lw=1.6, label=f"plant ({a.rms_mm[lg.name]:.2f} mm RMS)")
             if (~m).any():
@@ -1258,7 +1300,12 @@ def plot_calibration(c: Calibration, prefix: str | Path, cameras: Sequence[Camer
         ax[0].set_ylim(1e-4, 1)
         ax[0].set_xlabel(f"deviation / ({c.tof.sigma_rel * 100:.2f} % of reading)")
         ax[0].legend(fontsize=8)
-    levels = [(float(np.mean(lg.tof_m[lg.rest])) * 1e3, v) for lg in c.logs for n, v in c.tof.sigma_rel_per_log.items() if n == lg.name]
+    levels = [
+        (float(np.mean(lg.tof_m[lg.rest])) * 1e3, v)
+        for lg in c.logs
+        for n, v in c.tof.sigma_rel_per_log.items()
+        if n == lg.name
+    ]
     if levels:
         lv = np.array(levels)
         ax[1].plot(lv[:, 0], lv[:, 1] * lv[:, 0], "o", color="0.3", label="real, per log at rest")
@@ -1324,18 +1371,28 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
         help="peter: the real step-response files; softtwin: t_s,valve,tof_mm CSV; camera: the camera "
         "time_length table (gives tau_in); auto (default): by content",
     )
-    p.add_argument("--fix", action="append", default=[], metavar="KEY=VALUE", help="hold an [actuator] key at a value (repeatable)")
-    p.add_argument("--tof-offset-mm", type=float, default=0.0, help="TOF reading at rest minus the actuator's rest length (default 0)")
+    p.add_argument(
+        "--fix", action="append", default=[], metavar="KEY=VALUE", help="hold an [actuator] key at a value (repeatable)"
+    )
+    p.add_argument(
+        "--tof-offset-mm",
+        type=float,
+        default=0.0,
+        help="TOF reading at rest minus the actuator's rest length (default 0)",
+    )
     p.add_argument("--no-per-log", action="store_true", help="skip the per-log fits (ranges)")
     p.add_argument("-o", "--output", help="write the TOML here instead of standard output")
-    p.add_argument("--plot", metavar="PREFIX", help="also write PREFIX-replay.png, PREFIX-noise.png (and PREFIX-fills.png)")
+    p.add_argument(
+        "--plot", metavar="PREFIX", help="also write PREFIX-replay.png, PREFIX-noise.png (and PREFIX-fills.png)"
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="do not list skipped lines")
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="softtwin calibrate",
-        description="Fit the actuator plant ([actuator]) and the TOF model ([sensors]) to logs and print the TOML tables.",
+        description="Fit the actuator plant ([actuator]) and the TOF model ([sensors]) to logs and print the TOML "
+        "tables.",
     )
     _add_arguments(p)
     return p
@@ -1352,7 +1409,8 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "calibrate",
         help="fit the actuator and TOF models to logs, print [actuator]/[sensors] TOML",
-        description="Fit the actuator plant ([actuator]) and the TOF model ([sensors]) to logs and print the TOML tables.",
+        description="Fit the actuator plant ([actuator]) and the TOF model ([sensors]) to logs and print the TOML "
+        "tables.",
     )
     _add_arguments(p)
     p.set_defaults(func=_run)
@@ -1387,7 +1445,9 @@ def _run(args) -> int:
         if fmt == "camera":
             cam = load_camera_heights(path)
             if cam.unit != "m":
-                raise ValueError(f"{f}: a camera pixel series has no command timing; only the time_length table (mm) is used")
+                raise ValueError(
+                    f"{f}: a camera pixel series has no command timing; only the time_length table (mm) is used"
+                )
             cams.append(cam)
             continue
         lg = load_softtwin_csv(path) if fmt == "softtwin" else prepare_peter_log(load_step_response(path))
@@ -1400,7 +1460,9 @@ def _run(args) -> int:
         logs.append(lg)
     if not logs:
         raise ValueError("no usable log")
-    cal = calibrate(logs, cams, fixed=fixed, tof_offset_mm=args.tof_offset_mm, per_log=not args.no_per_log, tof_only_too=True)
+    cal = calibrate(
+        logs, cams, fixed=fixed, tof_offset_mm=args.tof_offset_mm, per_log=not args.no_per_log, tof_only_too=True
+    )
     text = format_toml(cal)
     if args.plot:
         for path in plot_calibration(cal, args.plot, cams):

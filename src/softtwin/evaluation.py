@@ -76,7 +76,9 @@ def format_table(table: dict, robot_length_m: float | None = None) -> str:
     return "\n".join(lines)
 
 
-def lengths_trajectory(geo: kin.Geometry, t, seed: int = 0, reach: float = 0.95, rest_s: float = 0.0, ramp_s: float = 2.0):
+def lengths_trajectory(
+    geo: kin.Geometry, t, seed: int = 0, reach: float = 0.95, rest_s: float = 0.0, ramp_s: float = 2.0
+):
     """A smooth trajectory of actuator lengths that sweeps the workspace out to its boundary.
 
     Each actuator follows a sum of three sinusoids (periods 6-40 s, random phases) scaled so that
@@ -109,7 +111,9 @@ def lengths_trajectory(geo: kin.Geometry, t, seed: int = 0, reach: float = 0.95,
     periods = rng.uniform(6.0, 40.0, (3, N))
     phases = rng.uniform(0, 2 * np.pi, (3, N))
     weights = rng.uniform(0.5, 1.0, (3, N))
-    u = np.sum(weights[:, None, :] * np.sin(2 * np.pi * t[None, :, None] / periods[:, None, :] + phases[:, None, :]), axis=0)
+    u = np.sum(
+        weights[:, None, :] * np.sin(2 * np.pi * t[None, :, None] / periods[:, None, :] + phases[:, None, :]), axis=0
+    )
     u = u / np.sum(weights, axis=0)  # in [-1, 1]
     u = u / max(np.max(np.abs(u)), 1e-12)
     lo, hi = geo.flat_limits()
@@ -126,6 +130,7 @@ __all__ = ["TABLE_KEYS", "TABLE_ROWS", "error_table", "format_table", "lengths_t
 
 
 # --- TOF filters on the real step responses ---------------------------------------------------
+
 
 def run_filter(filt, t, z) -> np.ndarray:
     """Filtered values after each reading.
@@ -255,6 +260,7 @@ def compare_filters(logs, filters: dict) -> dict:
 
 # --- a noisy robot that is richer than the observers' model ----------------------------------
 
+
 def synthetic_run(robot, duration_s: float = 60.0, seed: int = 0, skew=None, reach: float = 0.95, rest_s: float = 2.0):
     """Sensor log and ground truth of a robot following :func:`lengths_trajectory`.
 
@@ -315,7 +321,15 @@ def synthetic_run(robot, duration_s: float = 60.0, seed: int = 0, skew=None, rea
     return t, tof, roll, pitch, truth
 
 
-def observer_accuracy(robot, observer: str, duration_s: float = 60.0, period_s: float = 0.1, seed: int = 0, settle_s: float = 2.0, tare_s: float = 1.5):
+def observer_accuracy(
+    robot,
+    observer: str,
+    duration_s: float = 60.0,
+    period_s: float = 0.1,
+    seed: int = 0,
+    settle_s: float = 2.0,
+    tare_s: float = 1.5,
+):
     """The paper's experiment on :func:`synthetic_run`: the tip every ``period_s`` after ``settle_s``.
 
     The observer tares its IMUs on the first ``tare_s`` (the robot rests straight for 2 s).

@@ -35,9 +35,9 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -46,8 +46,17 @@ from .robot import Robot, default_robot_path, load_robot
 # The twin, the link and the observers are imported when an experiment runs, so that
 # ``softtwin --help`` (which imports every subcommand's module) stays fast.
 
-__all__ = ["ExperimentResult", "run_experiment", "run_experiments", "result_json",
-           "format_result", "plot_result", "register", "main", "REACH_BINS"]
+__all__ = [
+    "ExperimentResult",
+    "run_experiment",
+    "run_experiments",
+    "result_json",
+    "format_result",
+    "plot_result",
+    "register",
+    "main",
+    "REACH_BINS",
+]
 
 #: Number of bins of the tip's distance from the axis for the error-vs-reach summary.
 REACH_BINS = 4
@@ -132,9 +141,14 @@ class _Tracker:
             err = goal[j] - L[j]
             if abs(err) < DEADBAND_M:
                 continue
-            pulse = pulse_for_elongation(L[j] * 1e3, goal[j] * 1e3, self.params[j],
-                                         max_pulse_s=min(self.pulse_max_s, 2 * CONTROL_PERIOD_S),
-                                         settled=False, tolerance_mm=DEADBAND_M * 1e3)
+            pulse = pulse_for_elongation(
+                L[j] * 1e3,
+                goal[j] * 1e3,
+                self.params[j],
+                max_pulse_s=min(self.pulse_max_s, 2 * CONTROL_PERIOD_S),
+                settled=False,
+                tolerance_mm=DEADBAND_M * 1e3,
+            )
             dur = round(pulse.duration_s, 3)
             if pulse.valve == Valve.CLOSED or dur < 0.002:
                 continue
@@ -194,9 +208,9 @@ class _Feeder:
                     any_imu = True
             if any_tof or any_imu:
                 for name, obs in self.observers.items():
-                    self.estimates[name] = obs.update(t, tof if any_tof else None,
-                                                      roll if any_imu else None,
-                                                      pitch if any_imu else None)
+                    self.estimates[name] = obs.update(
+                        t, tof if any_tof else None, roll if any_imu else None, pitch if any_imu else None
+                    )
 
 
 def _bend(pose) -> float:
@@ -215,17 +229,20 @@ def _by_reach(reach_m: np.ndarray, est: np.ndarray, truth: np.ndarray, bins: int
     idx = np.clip(np.searchsorted(edges, reach_m, side="right") - 1, 0, bins - 1)
     for b in range(bins):
         sel = idx == b
-        out.append({
-            "reach_mm_lo": float(edges[b] * 1e3),
-            "reach_mm_hi": float(edges[b + 1] * 1e3),
-            "samples": int(sel.sum()),
-            "global_mae_mm": float(g[sel].mean()) if sel.any() else float("nan"),
-        })
+        out.append(
+            {
+                "reach_mm_lo": float(edges[b] * 1e3),
+                "reach_mm_hi": float(edges[b + 1] * 1e3),
+                "samples": int(sel.sum()),
+                "global_mae_mm": float(g[sel].mean()) if sel.any() else float("nan"),
+            }
+        )
     return out
 
 
-def run_experiment(robot: Robot, observer: str | None = None, duration_s: float = 60.0,
-                   period_s: float = 0.1, seed: int = 0, **kw) -> ExperimentResult:
+def run_experiment(
+    robot: Robot, observer: str | None = None, duration_s: float = 60.0, period_s: float = 0.1, seed: int = 0, **kw
+) -> ExperimentResult:
     """Run the evaluation of one observer on the twin (virtual time).
 
     Parameters
@@ -251,10 +268,18 @@ def run_experiment(robot: Robot, observer: str | None = None, duration_s: float 
     return run_experiments(robot, (observer,), duration_s, period_s, seed, **kw)[observer]
 
 
-def run_experiments(robot: Robot, observers=("cc", "rigid"), duration_s: float = 60.0,
-                    period_s: float = 0.1, seed: int = 0, *, payload_g: float | None = None,
-                    warmup_s: float = WARMUP_S, reach: float = 0.95,
-                    progress: Callable[[float], None] | None = None) -> dict:
+def run_experiments(
+    robot: Robot,
+    observers=("cc", "rigid"),
+    duration_s: float = 60.0,
+    period_s: float = 0.1,
+    seed: int = 0,
+    *,
+    payload_g: float | None = None,
+    warmup_s: float = WARMUP_S,
+    reach: float = 0.95,
+    progress: Callable[[float], None] | None = None,
+) -> dict:
     """Run the evaluation on the twin for several observers watching the same run.
 
     The robot's motion does not depend on the observers (the tracking feedback uses the true
@@ -300,8 +325,7 @@ def run_experiments(robot: Robot, observers=("cc", "rigid"), duration_s: float =
     wall0 = time.perf_counter()
     clock = VirtualClock()
     sim = SimulatedRobot(robot, seed, payload_g=payload_g, t0_s=clock.now())
-    feeder = _Feeder({n: make_observer(n, robot, tare_s=TARE_S) for n in observers},
-                     robot.n_modules)
+    feeder = _Feeder({n: make_observer(n, robot, tare_s=TARE_S) for n in observers}, robot.n_modules)
     dev = VirtualDevice(robot, seed, clock, sim=sim, on_telemetry=feeder, queue_size=64)
     if not dev.open():
         raise RuntimeError(f"the twin did not answer the handshake: {dev.last_error}")
@@ -357,12 +381,23 @@ def run_experiments(robot: Robot, observers=("cc", "rigid"), duration_s: float =
         est_a = np.array(est[n])
         ok = np.all(np.isfinite(est_a), axis=1)
         if not ok.all():
-            raise RuntimeError(f"observer {n} had no estimate at {int((~ok).sum())} of "
-                               f"{len(ok)} samples")
-        out[n] = ExperimentResult(n, int(seed), float(duration_s), float(period_s), ts_a, est_a,
-                                  tru_a, ev.error_table(est_a, tru_a), robot.rest_height(),
-                                  reach_a, bend_a, _by_reach(reach_a, est_a, tru_a, REACH_BINS),
-                                  dict(tracker.commands), wall)
+            raise RuntimeError(f"observer {n} had no estimate at {int((~ok).sum())} of {len(ok)} samples")
+        out[n] = ExperimentResult(
+            n,
+            int(seed),
+            float(duration_s),
+            float(period_s),
+            ts_a,
+            est_a,
+            tru_a,
+            ev.error_table(est_a, tru_a),
+            robot.rest_height(),
+            reach_a,
+            bend_a,
+            _by_reach(reach_a, est_a, tru_a, REACH_BINS),
+            dict(tracker.commands),
+            wall,
+        )
     return out
 
 
@@ -398,17 +433,21 @@ def format_result(res: ExperimentResult) -> str:
 
     L_mm = res.robot_length_m * 1e3
     pct = {row: {k: 100.0 * v / L_mm for k, v in vals.items()} for row, vals in res.table.items()}
-    lines = [f"softtwin experiment --sim: observer {res.observer}, seed {res.seed}, "
-             f"{res.duration_s:g} s sampled every {res.period_s:g} s ({res.samples} samples), "
-             "tip error vs the twin's ground truth",
-             format_table(res.table, res.robot_length_m),
-             "The same in % of the robot length:",
-             format_table(pct)]
+    lines = [
+        f"softtwin experiment --sim: observer {res.observer}, seed {res.seed}, "
+        f"{res.duration_s:g} s sampled every {res.period_s:g} s ({res.samples} samples), "
+        "tip error vs the twin's ground truth",
+        format_table(res.table, res.robot_length_m),
+        "The same in % of the robot length:",
+        format_table(pct),
+    ]
     if res.by_reach:
         lines.append("Global MAE by the tip's distance from the axis:")
         for b in res.by_reach:
-            lines.append(f"  {b['reach_mm_lo']:6.1f} - {b['reach_mm_hi']:6.1f} mm: "
-                         f"{b['global_mae_mm']:6.2f} mm ({b['samples']} samples)")
+            lines.append(
+                f"  {b['reach_mm_lo']:6.1f} - {b['reach_mm_hi']:6.1f} mm: "
+                f"{b['global_mae_mm']:6.2f} mm ({b['samples']} samples)"
+            )
     return "\n".join(lines)
 
 
@@ -430,18 +469,20 @@ def plot_result(res: ExperimentResult, path: str | Path, extra: ExperimentResult
     fig, axes = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True, constrained_layout=True)
     for ax, i, name in zip(axes, (0, 1), ("X", "Y")):
         ax.plot(res.t_s, res.truth[:, i] * 1e3, color="black", lw=1.6, label="real (twin)")
-        ax.plot(res.t_s, res.estimate[:, i] * 1e3, color="tab:blue", lw=1.0,
-                label=f"observed ({res.observer})")
+        ax.plot(res.t_s, res.estimate[:, i] * 1e3, color="tab:blue", lw=1.0, label=f"observed ({res.observer})")
         if extra is not None:
-            ax.plot(extra.t_s, extra.estimate[:, i] * 1e3, color="tab:red", lw=1.0,
-                    label=f"observed ({extra.observer})")
+            ax.plot(
+                extra.t_s, extra.estimate[:, i] * 1e3, color="tab:red", lw=1.0, label=f"observed ({extra.observer})"
+            )
         ax.set_ylabel(f"tip {name} [mm]")
         ax.grid(True, alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=8, ncol=3)
     axes[-1].set_xlabel("time [s]")
     g = res.table["Global"]
-    axes[0].set_title(f"softtwin experiment --sim: seed {res.seed}, observer {res.observer}: "
-                      f"Global MAE {g['mae']:.2f} mm", fontsize=10)
+    axes[0].set_title(
+        f"softtwin experiment --sim: seed {res.seed}, observer {res.observer}: Global MAE {g['mae']:.2f} mm",
+        fontsize=10,
+    )
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -467,13 +508,16 @@ class _Progress:
 
 def _cmd(args) -> int:
     if not args.sim:
-        print("softtwin experiment: error: only --sim is available (the real robot needs a "
-              "motion-capture reference)", file=sys.stderr)
+        print(
+            "softtwin experiment: error: only --sim is available (the real robot needs a motion-capture reference)",
+            file=sys.stderr,
+        )
         return 2
     robot = load_robot(args.robot)
     progress = _Progress(sys.stderr) if sys.stderr.isatty() else None
-    res = run_experiment(robot, args.observer, args.duration_s, args.period_s, args.seed,
-                         payload_g=args.payload_g, progress=progress)
+    res = run_experiment(
+        robot, args.observer, args.duration_s, args.period_s, args.seed, payload_g=args.payload_g, progress=progress
+    )
     if args.plot:
         plot_result(res, args.plot)
     if args.json:
@@ -498,17 +542,27 @@ def register(subparsers) -> argparse.ArgumentParser:
         help="rerun the paper's observer evaluation on the digital twin",
         description="Move the twin along a smooth trajectory to its workspace boundary, run an "
         "observer on its telemetry and compare it every PERIOD with the twin's ground truth: "
-        "the paper's error table (MAE, RMSE, std, max, Q1, Q3 of X, Y, Global; mm).")
+        "the paper's error table (MAE, RMSE, std, max, Q1, Q3 of X, Y, Global; mm).",
+    )
     ap.add_argument("--sim", action="store_true", help="run on the digital twin (required)")
-    ap.add_argument("--robot", default=str(default_robot_path()),
-                    help="robot description (TOML; default robots/peter.toml)")
-    ap.add_argument("--observer", default=DEFAULT_OBSERVER, choices=list(OBSERVERS),
-                    help=f"observer (default {DEFAULT_OBSERVER}; rigid = the paper's)")
+    ap.add_argument(
+        "--robot", default=str(default_robot_path()), help="robot description (TOML; default robots/peter.toml)"
+    )
+    ap.add_argument(
+        "--observer",
+        default=DEFAULT_OBSERVER,
+        choices=list(OBSERVERS),
+        help=f"observer (default {DEFAULT_OBSERVER}; rigid = the paper's)",
+    )
     ap.add_argument("--duration-s", type=float, default=60.0, help="evaluated time [s] (default 60)")
     ap.add_argument("--period-s", type=float, default=0.1, help="sampling period [s] (default 0.1)")
     ap.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    ap.add_argument("--payload-g", type=float, default=None,
-                    help="tip payload of the twin [g] (default: the robot's [twin] payload_g)")
+    ap.add_argument(
+        "--payload-g",
+        type=float,
+        default=None,
+        help="tip payload of the twin [g] (default: the robot's [twin] payload_g)",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--plot", metavar="FILE.png", help="draw X and Y over time, observed vs real")
     ap.set_defaults(func=_cmd)

@@ -57,8 +57,11 @@ SENSORS_SCHEMA = {
         "valid": {"type": "boolean"},
         "mode": {"type": "string"},
         "tof_mm": {"type": "array", "items": {"type": ["number", "null"]}},
-        "height_mm": {"type": "array", "items": {"type": ["number", "null"]},
-                      "description": "filtered TOF heights (reading - offset)"},
+        "height_mm": {
+            "type": "array",
+            "items": {"type": ["number", "null"]},
+            "description": "filtered TOF heights (reading - offset)",
+        },
         "roll_deg": {"type": "array", "items": {"type": ["number", "null"]}},
         "pitch_deg": {"type": "array", "items": {"type": ["number", "null"]}},
         "lengths_mm": {"type": "array", "items": {"type": ["number", "null"]}},
@@ -75,11 +78,24 @@ def _num(v, scale=1.0, digits=3):
 
 #: Which foxglove-sdk message class a field of the dicts of :mod:`softtwin.viz.foxglove` holds.
 _SDK_FIELDS = {
-    "timestamp": "Timestamp", "lifetime": "Duration", "pose": "Pose", "position": "Vector3",
-    "orientation": "Quaternion", "rotation": "Quaternion", "translation": "Vector3", "size": "Vector3",
-    "color": "Color", "colors": "Color", "points": "Point3", "cylinders": "CylinderPrimitive",
-    "spheres": "SpherePrimitive", "lines": "LinePrimitive", "entities": "SceneEntity",
-    "deletions": "SceneEntityDeletion", "transforms": "FrameTransform", "metadata": "KeyValuePair",
+    "timestamp": "Timestamp",
+    "lifetime": "Duration",
+    "pose": "Pose",
+    "position": "Vector3",
+    "orientation": "Quaternion",
+    "rotation": "Quaternion",
+    "translation": "Vector3",
+    "size": "Vector3",
+    "color": "Color",
+    "colors": "Color",
+    "points": "Point3",
+    "cylinders": "CylinderPrimitive",
+    "spheres": "SpherePrimitive",
+    "lines": "LinePrimitive",
+    "entities": "SceneEntity",
+    "deletions": "SceneEntityDeletion",
+    "transforms": "FrameTransform",
+    "metadata": "KeyValuePair",
 }
 #: Integer ``type`` fields: the SDK's enum of each message.
 _SDK_ENUMS = {"LinePrimitive": "LinePrimitiveLineType", "SceneEntityDeletion": "SceneEntityDeletionType"}
@@ -96,8 +112,7 @@ def _sdk(name: str, d: dict):
             v = [_sdk(sub, x) for x in v] if isinstance(v, list) else _sdk(sub, v)
         elif key == "type" and name in _SDK_ENUMS:  # an integer in the JSON layout, an enum in the SDK
             enum = getattr(fm, _SDK_ENUMS[name])
-            v = next(m for m in (getattr(enum, a) for a in dir(enum))
-                     if isinstance(m, enum) and m.value == int(v))
+            v = next(m for m in (getattr(enum, a) for a in dir(enum)) if isinstance(m, enum) and m.value == int(v))
         kwargs[key] = v
     return getattr(fm, name)(**kwargs)
 
@@ -119,8 +134,14 @@ class FoxgloveLive:
         Prepended to the frame ids (``"peter/"`` -> ``peter/world``), for several robots.
     """
 
-    def __init__(self, robot: Robot, host: str = "127.0.0.1", name: str = "softtwin",
-                 max_rate_hz: float = 30.0, frame_prefix: str = "") -> None:
+    def __init__(
+        self,
+        robot: Robot,
+        host: str = "127.0.0.1",
+        name: str = "softtwin",
+        max_rate_hz: float = 30.0,
+        frame_prefix: str = "",
+    ) -> None:
         self.robot = robot
         self.host = host
         self.name = name
@@ -157,8 +178,7 @@ class FoxgloveLive:
             return self.port
         self.context = foxglove.Context()
         try:
-            self.server = foxglove.start_server(name=self.name, host=self.host, port=int(port),
-                                                context=self.context)
+            self.server = foxglove.start_server(name=self.name, host=self.host, port=int(port), context=self.context)
         except Exception as exc:  # the SDK raises its own error type for a taken port
             raise OSError(f"foxglove: cannot listen on {self.host}:{port}: {exc}") from exc
         ctx = self.context
@@ -206,9 +226,19 @@ class FoxgloveLive:
         """
         return f"{self.prefix}{name}"
 
-    def publish(self, estimate, robot: Robot | None = None, *, tof_m=None, target=None,
-                error_m: float | None = None, mode: str = "", valves: str = "",
-                t_ns: int | None = None, force: bool = False) -> bool:
+    def publish(
+        self,
+        estimate,
+        robot: Robot | None = None,
+        *,
+        tof_m=None,
+        target=None,
+        error_m: float | None = None,
+        mode: str = "",
+        valves: str = "",
+        t_ns: int | None = None,
+        force: bool = False,
+    ) -> bool:
         """Publish one estimate on every channel.
 
         Parameters
@@ -261,7 +291,9 @@ class FoxgloveLive:
             tof = [None if v is None else _num(v, 1e3, 2) for v in list(tof_m)[:M]]
         pose = est.pose
         msg = {
-            "t_s": _num(est.t, 1.0, 4), "valid": bool(est.valid), "mode": mode,
+            "t_s": _num(est.t, 1.0, 4),
+            "valid": bool(est.valid),
+            "mode": mode,
             "tof_mm": tof,
             "height_mm": [_num(v, 1e3, 3) for v in np.asarray(est.height, float)],
             "roll_deg": [_num(v, 180 / math.pi, 3) for v in np.asarray(est.roll, float)],

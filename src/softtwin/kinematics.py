@@ -640,9 +640,12 @@ def inverse_kinematics(
     if res <= tolerance:
         return IKResult(l, True, res, "reached", it, pos)
     return IKResult(
-        l, False, res,
+        l,
+        False,
+        res,
         f"unreachable: the closest reachable position is {res * 1e3:.2f} mm from the target",
-        it, pos,
+        it,
+        pos,
     )
 
 
@@ -675,6 +678,7 @@ __all__ = [
 # The server observes one sample per sensor frame; for a single sample, numpy's per-call overhead
 # dominates (about 1 ms for 9 modules). These plain-float versions compute the same models
 # (tested against the vectorised ones to 1e-12) in a few microseconds per module.
+
 
 def _mat_mul(A, B):
     return [[A[i][0] * B[0][j] + A[i][1] * B[1][j] + A[i][2] * B[2][j] for j in range(3)] for i in range(3)]
@@ -782,8 +786,9 @@ class Chain1:
         lengths: list = []
         for r in rows:
             lengths.extend(r[4])
-        return _pose_from_lists(self.geo, [r[0] for r in rows], [r[1] for r in rows],
-                                [r[2] for r in rows], [r[3] for r in rows], lengths)
+        return _pose_from_lists(
+            self.geo, [r[0] for r in rows], [r[1] for r in rows], [r[2] for r in rows], [r[3] for r in rows], lengths
+        )
 
 
 def cc_local_1(geo: Geometry, i: int, R_B, h: float, roll: float, pitch: float):
@@ -889,7 +894,9 @@ def cc_from_sensors_1(geo: Geometry, h, roll, pitch) -> Pose:
     """
     rows = sensor_inputs_1(h, roll, pitch)
     if rows is None:
-        return cc_from_sensors(geo, np.asarray(h, float), np.asarray(roll, float), np.asarray(pitch, float))  # NaN rules
+        return cc_from_sensors(
+            geo, np.asarray(h, float), np.asarray(roll, float), np.asarray(pitch, float)
+        )  # NaN rules
     return Chain1(geo, cc_local_1).pose(rows)
 
 

@@ -43,14 +43,30 @@ from __future__ import annotations
 import math
 import threading
 import time
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import serial
 
 from . import protocol as p
-from .link import (CLOSED, CONNECTING, LOST, READY, REASON_CLOSED, REASON_LINK_LOST,
-                   REASON_NOT_READY, REASON_UNCONFIRMED, REASON_UNSUPPORTED, CommandResult,
-                   ImuSample, LinkError, LinkInfo, Sample, _LinkBase, _Lost, log)
+from .link import (
+    CLOSED,
+    CONNECTING,
+    LOST,
+    READY,
+    REASON_CLOSED,
+    REASON_LINK_LOST,
+    REASON_NOT_READY,
+    REASON_UNCONFIRMED,
+    REASON_UNSUPPORTED,
+    CommandResult,
+    ImuSample,
+    LinkError,
+    LinkInfo,
+    Sample,
+    _LinkBase,
+    _Lost,
+    log,
+)
 from .protocol import VENT_RATIO
 
 __all__ = ["LegacyLink", "VENT_RATIO", "LEGACY_MAX_LINE"]
@@ -97,35 +113,63 @@ class LegacyLink(_LinkBase):
         Line end of the commands (default LF).
     """
 
-    def __init__(self, port_url: str, baud: int = 115200, *, modules: int = 2,
-                 actuators_per_module: int = 3, pulse_max_s: float = 2.0,
-                 fill_max_s: float = 6.0, min_vent_ratio: float = VENT_RATIO,
-                 euler_order: Sequence[str] = ("yaw", "roll", "pitch"), poll_hz: float = 20.0,
-                 boot_s: float = 2.0, silence_timeout_s: float = 1.0,
-                 reconnect_delay_s: float = 0.5, read_timeout_s: float = 0.02,
-                 write_timeout_s: float = 0.5, queue_size: int = 1024,
-                 port_factory: Callable[[], serial.SerialBase] | None = None,
-                 on_telemetry: Callable[[Sample], None] | None = None,
-                 on_state: Callable[[str], None] | None = None, reconnect: bool = True,
-                 eol: bytes = b"\n") -> None:
-        super().__init__(port_url, baud, port_factory, read_timeout_s, write_timeout_s,
-                         queue_size, on_telemetry, on_state)
+    def __init__(
+        self,
+        port_url: str,
+        baud: int = 115200,
+        *,
+        modules: int = 2,
+        actuators_per_module: int = 3,
+        pulse_max_s: float = 2.0,
+        fill_max_s: float = 6.0,
+        min_vent_ratio: float = VENT_RATIO,
+        euler_order: Sequence[str] = ("yaw", "roll", "pitch"),
+        poll_hz: float = 20.0,
+        boot_s: float = 2.0,
+        silence_timeout_s: float = 1.0,
+        reconnect_delay_s: float = 0.5,
+        read_timeout_s: float = 0.02,
+        write_timeout_s: float = 0.5,
+        queue_size: int = 1024,
+        port_factory: Callable[[], serial.SerialBase] | None = None,
+        on_telemetry: Callable[[Sample], None] | None = None,
+        on_state: Callable[[str], None] | None = None,
+        reconnect: bool = True,
+        eol: bytes = b"\n",
+    ) -> None:
+        super().__init__(
+            port_url, baud, port_factory, read_timeout_s, write_timeout_s, queue_size, on_telemetry, on_state
+        )
         order = tuple(euler_order)
-        if not order or any(n not in _EULER_NAMES for n in order) or \
-                order.count("roll") != 1 or order.count("pitch") != 1:
-            raise ValueError(f"LegacyLink: euler_order {order!r} must name 'roll' and 'pitch' "
-                             f"once each, from {_EULER_NAMES}")
+        if (
+            not order
+            or any(n not in _EULER_NAMES for n in order)
+            or order.count("roll") != 1
+            or order.count("pitch") != 1
+        ):
+            raise ValueError(
+                f"LegacyLink: euler_order {order!r} must name 'roll' and 'pitch' once each, from {_EULER_NAMES}"
+            )
         if not (math.isfinite(poll_hz) and poll_hz > 0):
             raise ValueError(f"LegacyLink: poll_hz {poll_hz!r} must be > 0 [Hz]")
         if not (math.isfinite(min_vent_ratio) and min_vent_ratio >= 0):
             raise ValueError(f"LegacyLink: min_vent_ratio {min_vent_ratio!r} must be >= 0")
         pulse_max_ms = int(round(pulse_max_s * 1000.0))
         fill_max_ms = int(round(fill_max_s * 1000.0))
-        limits = p.RobotLimits(modules, (actuators_per_module,) * modules, pulse_max_ms,
-                               fill_max_ms, 1)
+        limits = p.RobotLimits(modules, (actuators_per_module,) * modules, pulse_max_ms, fill_max_ms, 1)
         self.limits = limits
-        self._info = LinkInfo(port_url, 0, "legacy", modules, limits.actuators,
-                              pulse_max_ms / 1000.0, fill_max_ms / 1000.0, 0.0, None, limits)
+        self._info = LinkInfo(
+            port_url,
+            0,
+            "legacy",
+            modules,
+            limits.actuators,
+            pulse_max_ms / 1000.0,
+            fill_max_ms / 1000.0,
+            0.0,
+            None,
+            limits,
+        )
         self.min_vent_ratio = float(min_vent_ratio)
         self.euler_order = order
         self.poll_hz = float(poll_hz)
@@ -135,8 +179,8 @@ class LegacyLink(_LinkBase):
         self.reconnect = reconnect
         self.eol = eol
         n = limits.total_actuators
-        self._fill_ms = [0.0] * n          # host-side cumulative inflation [ms]
-        self._last_fill_ms = [0] * n       # last fill pulse not yet matched by a long vent
+        self._fill_ms = [0.0] * n  # host-side cumulative inflation [ms]
+        self._last_fill_ms = [0] * n  # last fill pulse not yet matched by a long vent
         self._estop_latched = False
         self._asm = p.LineAssembler(LEGACY_MAX_LINE)
         self._last_rx = 0.0
@@ -183,8 +227,7 @@ class LegacyLink(_LinkBase):
                 raise LinkError(f"{self.port_url}: the link is closed")
             if not self._started:
                 self._started = True
-                t = threading.Thread(target=self._run, name=f"legacy-io {self.port_url}",
-                                     daemon=True)
+                t = threading.Thread(target=self._run, name=f"legacy-io {self.port_url}", daemon=True)
                 self._threads.append(t)
                 t.start()
         return self.wait_state(READY, self.boot_s + 1.0 if wait_s is None else wait_s)
@@ -208,8 +251,7 @@ class LegacyLink(_LinkBase):
         self._close_port()
         self._set_state(CLOSED)
 
-    def inflate(self, module: int, actuator: int, duration_s: float,
-                timeout_s: float | None = None) -> CommandResult:
+    def inflate(self, module: int, actuator: int, duration_s: float, timeout_s: float | None = None) -> CommandResult:
         """Send ``f,<valve>,<ms>``: fill one actuator for ``duration_s`` [s] (unconfirmed).
 
         Refused without sending: out of range (``RANGE``), past ``fill_max_s`` (``LIMIT``),
@@ -231,12 +273,16 @@ class LegacyLink(_LinkBase):
             return err
         with self._lock:
             if self._estop_latched:
-                return CommandResult(False, p.FAULT, detail="ESTOP latched on the host: "
-                                     "reset_faults() first")
+                return CommandResult(False, p.FAULT, detail="ESTOP latched on the host: reset_faults() first")
             if self._fill_ms[idx] + ms > self.limits.fill_max_ms:
-                return CommandResult(False, p.LIMIT, detail=(
-                    f"not sent: fill of module {module} actuator {actuator} would reach "
-                    f"{(self._fill_ms[idx] + ms) / 1000.0:.3f} s > {self._info.fill_max_s:g} s"))
+                return CommandResult(
+                    False,
+                    p.LIMIT,
+                    detail=(
+                        f"not sent: fill of module {module} actuator {actuator} would reach "
+                        f"{(self._fill_ms[idx] + ms) / 1000.0:.3f} s > {self._info.fill_max_s:g} s"
+                    ),
+                )
         result = self._send(f"f,{idx},{ms}")
         if result.ok:
             with self._lock:
@@ -244,8 +290,7 @@ class LegacyLink(_LinkBase):
                 self._last_fill_ms[idx] = ms
         return result
 
-    def vent(self, module: int, actuator: int, duration_s: float,
-             timeout_s: float | None = None) -> CommandResult:
+    def vent(self, module: int, actuator: int, duration_s: float, timeout_s: float | None = None) -> CommandResult:
         """Send ``e,<valve>,<ms>``: vent one actuator for ``duration_s`` [s] (unconfirmed).
 
         Refused without sending when shorter than ``min_vent_ratio`` times the last fill of
@@ -266,13 +311,17 @@ class LegacyLink(_LinkBase):
         if err is not None:
             return err
         with self._lock:
-            need = min(self.limits.pulse_max_ms,
-                       int(math.ceil(self.min_vent_ratio * self._last_fill_ms[idx])))
+            need = min(self.limits.pulse_max_ms, int(math.ceil(self.min_vent_ratio * self._last_fill_ms[idx])))
         if ms < need:
-            return CommandResult(False, p.RANGE, detail=(
-                f"not sent: vent of {ms} ms on module {module} actuator {actuator} is shorter "
-                f"than {self.min_vent_ratio:g} x its last fill ({self._last_fill_ms[idx]} ms): "
-                f"venting is slower than filling on PETER, vent at least {need} ms"))
+            return CommandResult(
+                False,
+                p.RANGE,
+                detail=(
+                    f"not sent: vent of {ms} ms on module {module} actuator {actuator} is shorter "
+                    f"than {self.min_vent_ratio:g} x its last fill ({self._last_fill_ms[idx]} ms): "
+                    f"venting is slower than filling on PETER, vent at least {need} ms"
+                ),
+            )
         result = self._send(f"e,{idx},{ms}")
         if result.ok:
             self._vented(idx, ms)
@@ -286,9 +335,14 @@ class LegacyLink(_LinkBase):
         timeout_s : float [s], optional
             Ignored (the legacy firmware does not answer).
         """
-        return CommandResult(False, REASON_UNSUPPORTED, detail=(
-            "the legacy firmware has no close command; every pulse ends by itself within "
-            f"{self._info.pulse_max_s:g} s"))
+        return CommandResult(
+            False,
+            REASON_UNSUPPORTED,
+            detail=(
+                "the legacy firmware has no close command; every pulse ends by itself within "
+                f"{self._info.pulse_max_s:g} s"
+            ),
+        )
 
     def estop(self, timeout_s: float | None = None) -> CommandResult:
         """Vent every actuator for ``pulse_max_s`` and latch a host-side ESTOP (unconfirmed).
@@ -307,12 +361,21 @@ class LegacyLink(_LinkBase):
                 self._vented(idx, ms)
         bad = [r for r in results if not r.ok]
         if bad:
-            return CommandResult(False, bad[0].reason, sum(r.latency_s for r in results), None,
-                                 f"ESTOP: {len(bad)} of {len(results)} vent commands not sent: "
-                                 f"{bad[0].detail}")
-        return CommandResult(True, REASON_UNCONFIRMED, sum(r.latency_s for r in results), None,
-                             f"vented all {len(results)} actuators for {ms} ms; the legacy "
-                             "firmware sends no acknowledgement", confirmed=False)
+            return CommandResult(
+                False,
+                bad[0].reason,
+                sum(r.latency_s for r in results),
+                None,
+                f"ESTOP: {len(bad)} of {len(results)} vent commands not sent: {bad[0].detail}",
+            )
+        return CommandResult(
+            True,
+            REASON_UNCONFIRMED,
+            sum(r.latency_s for r in results),
+            None,
+            f"vented all {len(results)} actuators for {ms} ms; the legacy firmware sends no acknowledgement",
+            confirmed=False,
+        )
 
     def reset_faults(self, timeout_s: float | None = None) -> CommandResult:
         """Clear the host-side ESTOP latch (the board has none).
@@ -339,8 +402,7 @@ class LegacyLink(_LinkBase):
             Ignored (nothing is sent).
         """
         if not p.RATE_MIN_HZ <= hz <= p.RATE_MAX_HZ:
-            return CommandResult(False, p.RANGE, detail=f"rate {hz} Hz outside "
-                                 f"{p.RATE_MIN_HZ}..{p.RATE_MAX_HZ}")
+            return CommandResult(False, p.RANGE, detail=f"rate {hz} Hz outside {p.RATE_MIN_HZ}..{p.RATE_MAX_HZ}")
         self.poll_hz = float(hz)
         return CommandResult(True, "", detail="legacy: host-side polling rate", confirmed=True)
 
@@ -350,8 +412,7 @@ class LegacyLink(_LinkBase):
             if isinstance(v, bool) or not isinstance(v, int):
                 raise TypeError(f"legacy {kind}: {name} {v!r} must be an int")
         if not isinstance(duration_s, (int, float)) or not math.isfinite(duration_s):
-            raise ValueError(f"legacy {kind}: duration_s {duration_s!r} is not a finite "
-                             "number [s]")
+            raise ValueError(f"legacy {kind}: duration_s {duration_s!r} is not a finite number [s]")
         ms = int(round(duration_s * 1000.0))
         why = self.limits.check_pulse(module, actuator, ms)
         if why:
@@ -380,9 +441,14 @@ class LegacyLink(_LinkBase):
             return CommandResult(False, REASON_LINK_LOST, 0.0, None, str(e))
         with self._lock:
             self.unconfirmed += 1
-        return CommandResult(True, REASON_UNCONFIRMED, time.monotonic() - t0, None,
-                             f"sent {text!r}; the legacy firmware sends no acknowledgement",
-                             confirmed=False)
+        return CommandResult(
+            True,
+            REASON_UNCONFIRMED,
+            time.monotonic() - t0,
+            None,
+            f"sent {text!r}; the legacy firmware sends no acknowledgement",
+            confirmed=False,
+        )
 
     _lost_reason: str | None = None
 
@@ -414,7 +480,7 @@ class LegacyLink(_LinkBase):
 
     def _serve(self, port: serial.SerialBase) -> None:
         boot_end = time.monotonic() + self.boot_s
-        while time.monotonic() < boot_end:         # the Arduino resets: send nothing
+        while time.monotonic() < boot_end:  # the Arduino resets: send nothing
             if self._stop.is_set():
                 raise _Lost("closed")
             self._lines(port)
@@ -482,10 +548,19 @@ class LegacyLink(_LinkBase):
         self._answer_index = first - 1 + len(values) // k
         out = []
         for i in range(len(values) // k):
-            named = dict(zip(self.euler_order, values[i * k:(i + 1) * k]))
+            named = dict(zip(self.euler_order, values[i * k : (i + 1) * k]))
             if abs(named["roll"]) > 180.0 or abs(named["pitch"]) > 180.0:
                 return None
-            out.append(ImuSample(first + i, math.radians(named["roll"]),
-                                 math.radians(named["pitch"]), -1, p.ImuStatus.OK, now, now,
-                                 None))
+            out.append(
+                ImuSample(
+                    first + i,
+                    math.radians(named["roll"]),
+                    math.radians(named["pitch"]),
+                    -1,
+                    p.ImuStatus.OK,
+                    now,
+                    now,
+                    None,
+                )
+            )
         return out

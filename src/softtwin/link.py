@@ -31,25 +31,59 @@ import logging
 import os
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import serial
 
 from .serial.driver import DeviceCommands, LinkError, TelemetryQueue, session_attribute
-from .serial.events import (CLOSED, CONNECTING, LINK_STATES, LOST, READY, REASON_CLOSED,
-                            REASON_LINK_LOST, REASON_NOT_READY, REASON_TIMEOUT,
-                            REASON_UNCONFIRMED, REASON_UNSUPPORTED, STATE_CHANGES, CommandResult,
-                            ImuSample, LinkCounters, LinkInfo, Lost, Sample, StatusSample,
-                            TofSample)
+from .serial.events import (
+    CLOSED,
+    CONNECTING,
+    LINK_STATES,
+    LOST,
+    READY,
+    REASON_CLOSED,
+    REASON_LINK_LOST,
+    REASON_NOT_READY,
+    REASON_TIMEOUT,
+    REASON_UNCONFIRMED,
+    REASON_UNSUPPORTED,
+    STATE_CHANGES,
+    CommandResult,
+    ImuSample,
+    LinkCounters,
+    LinkInfo,
+    Lost,
+    Sample,
+    StatusSample,
+    TofSample,
+)
 from .serial.host import HostSession, TimeUnwrapper
 
 __all__ = [
-    "CONNECTING", "READY", "LOST", "CLOSED", "LINK_STATES",
-    "REASON_TIMEOUT", "REASON_LINK_LOST", "REASON_NOT_READY", "REASON_CLOSED",
-    "REASON_UNCONFIRMED", "REASON_UNSUPPORTED",
-    "LinkError", "CommandResult", "LinkInfo", "LinkCounters",
-    "TofSample", "ImuSample", "StatusSample", "Sample", "TimeUnwrapper", "TelemetryQueue",
-    "SerialLink", "DeviceCommands",
+    "CONNECTING",
+    "READY",
+    "LOST",
+    "CLOSED",
+    "LINK_STATES",
+    "REASON_TIMEOUT",
+    "REASON_LINK_LOST",
+    "REASON_NOT_READY",
+    "REASON_CLOSED",
+    "REASON_UNCONFIRMED",
+    "REASON_UNSUPPORTED",
+    "LinkError",
+    "CommandResult",
+    "LinkInfo",
+    "LinkCounters",
+    "TofSample",
+    "ImuSample",
+    "StatusSample",
+    "Sample",
+    "TimeUnwrapper",
+    "TelemetryQueue",
+    "SerialLink",
+    "DeviceCommands",
 ]
 
 log = logging.getLogger(__name__)
@@ -65,8 +99,17 @@ class _Lost(Exception):
 class _LinkBase:
     """State, callbacks, telemetry queue and counters shared by SerialLink and LegacyLink."""
 
-    def __init__(self, port_url: str, baud: int, port_factory, read_timeout_s: float,
-                 write_timeout_s: float, queue_size: int, on_telemetry, on_state) -> None:
+    def __init__(
+        self,
+        port_url: str,
+        baud: int,
+        port_factory,
+        read_timeout_s: float,
+        write_timeout_s: float,
+        queue_size: int,
+        on_telemetry,
+        on_state,
+    ) -> None:
         if isinstance(port_url, os.PathLike):
             port_url = os.fspath(port_url)
         if not isinstance(port_url, str) or not port_url:
@@ -187,9 +230,9 @@ class _LinkBase:
             except Exception:
                 pass
         else:
-            port = serial.serial_for_url(self.port_url, baudrate=self.baud,
-                                         timeout=self._read_timeout_s,
-                                         write_timeout=self._write_timeout_s)
+            port = serial.serial_for_url(
+                self.port_url, baudrate=self.baud, timeout=self._read_timeout_s, write_timeout=self._write_timeout_s
+            )
         try:
             port.reset_input_buffer()
         except Exception:
@@ -224,7 +267,6 @@ class _LinkBase:
     def _sleep(self, seconds: float) -> bool:
         """Sleep unless closing; True when the link is being closed."""
         return self._stop.wait(max(0.0, seconds))
-
 
 
 class SerialLink(_LinkBase, DeviceCommands):
@@ -276,26 +318,44 @@ class SerialLink(_LinkBase, DeviceCommands):
     ...     print(link.info.modules, link.inflate(1, 0, 0.5))
     """
 
-    def __init__(self, port_url: str, baud: int = 115200, *,
-                 port_factory: Callable[[], serial.SerialBase] | None = None,
-                 boot_timeout_s: float = 2.0, handshake_timeout_s: float = 0.5,
-                 handshake_attempts: int = 3, command_timeout_s: float = 0.5,
-                 heartbeat_period_s: float = 0.1, silence_timeout_s: float = 1.0,
-                 reconnect_delay_s: float = 0.5, read_timeout_s: float = 0.02,
-                 write_timeout_s: float = 0.5, queue_size: int = 1024,
-                 on_telemetry: Callable[[Sample], None] | None = None,
-                 on_state: Callable[[str], None] | None = None,
-                 reconnect: bool = True) -> None:
-        super().__init__(port_url, baud, port_factory, read_timeout_s, write_timeout_s,
-                         queue_size, on_telemetry, on_state)
+    def __init__(
+        self,
+        port_url: str,
+        baud: int = 115200,
+        *,
+        port_factory: Callable[[], serial.SerialBase] | None = None,
+        boot_timeout_s: float = 2.0,
+        handshake_timeout_s: float = 0.5,
+        handshake_attempts: int = 3,
+        command_timeout_s: float = 0.5,
+        heartbeat_period_s: float = 0.1,
+        silence_timeout_s: float = 1.0,
+        reconnect_delay_s: float = 0.5,
+        read_timeout_s: float = 0.02,
+        write_timeout_s: float = 0.5,
+        queue_size: int = 1024,
+        on_telemetry: Callable[[Sample], None] | None = None,
+        on_state: Callable[[str], None] | None = None,
+        reconnect: bool = True,
+    ) -> None:
+        super().__init__(
+            port_url, baud, port_factory, read_timeout_s, write_timeout_s, queue_size, on_telemetry, on_state
+        )
         self.session = HostSession(
-            self.port_url, boot_timeout_s=boot_timeout_s, handshake_timeout_s=handshake_timeout_s,
-            handshake_attempts=handshake_attempts, command_timeout_s=command_timeout_s,
-            heartbeat_period_s=heartbeat_period_s, silence_timeout_s=silence_timeout_s)
-        if isinstance(reconnect_delay_s, bool) or not isinstance(reconnect_delay_s, (int, float)) \
-                or not 0 <= reconnect_delay_s < float("inf"):
-            raise ValueError(f"SerialLink: reconnect_delay_s = {reconnect_delay_s!r} must be a "
-                             f"finite number >= 0 [s]")
+            self.port_url,
+            boot_timeout_s=boot_timeout_s,
+            handshake_timeout_s=handshake_timeout_s,
+            handshake_attempts=handshake_attempts,
+            command_timeout_s=command_timeout_s,
+            heartbeat_period_s=heartbeat_period_s,
+            silence_timeout_s=silence_timeout_s,
+        )
+        if (
+            isinstance(reconnect_delay_s, bool)
+            or not isinstance(reconnect_delay_s, (int, float))
+            or not 0 <= reconnect_delay_s < float("inf")
+        ):
+            raise ValueError(f"SerialLink: reconnect_delay_s = {reconnect_delay_s!r} must be a finite number >= 0 [s]")
         self.reconnect_delay_s = reconnect_delay_s
         self.reconnect = reconnect
         self._fatal = False
@@ -360,16 +420,16 @@ class SerialLink(_LinkBase, DeviceCommands):
             if not self._started:
                 self._started = True
                 for target, name in ((self._run, "link-io"), (self._timer, "link-hb")):
-                    t = threading.Thread(target=target, name=f"{name} {self.port_url}",
-                                         daemon=True)
+                    t = threading.Thread(target=target, name=f"{name} {self.port_url}", daemon=True)
                     self._threads.append(t)
                     t.start()
         s = self.session
         if wait_s is None:
             wait_s = s.boot_timeout_s + s.handshake_timeout_s * s.handshake_attempts + 1
         with self._state_cv:
-            self._state_cv.wait_for(lambda: self._state == READY or self._fatal or self._closed,
-                                    timeout=max(0.0, wait_s))
+            self._state_cv.wait_for(
+                lambda: self._state == READY or self._fatal or self._closed, timeout=max(0.0, wait_s)
+            )
             if self._fatal:
                 raise LinkError(self.last_error)
             return self._state == READY
@@ -415,8 +475,9 @@ class SerialLink(_LinkBase, DeviceCommands):
         cmd = sent[0]
         if cmd.result is None:
             with self._state_cv:
-                self._state_cv.wait_for(lambda: cmd.result is not None,
-                                        timeout=max(0.0, cmd.deadline_s - time.monotonic()))
+                self._state_cv.wait_for(
+                    lambda: cmd.result is not None, timeout=max(0.0, cmd.deadline_s - time.monotonic())
+                )
         if cmd.result is None:  # its deadline passed: the time-out is the session's rule
             self._transact(lambda now: (self.session.tick(now), b""))
             with self._state_cv:
@@ -479,8 +540,12 @@ class SerialLink(_LinkBase, DeviceCommands):
                     ev = self._changes.popleft()
                 if isinstance(ev, Lost):
                     quiet = ev.reason.startswith("cannot open")  # retried every reconnect delay
-                    log.log(logging.ERROR if ev.fatal else logging.DEBUG if quiet else
-                            logging.INFO, "%s: link lost: %s", self.port_url, ev.reason)
+                    log.log(
+                        logging.ERROR if ev.fatal else logging.DEBUG if quiet else logging.INFO,
+                        "%s: link lost: %s",
+                        self.port_url,
+                        ev.reason,
+                    )
                 self._report_state(ev.state)
 
     def _frames(self, port: serial.SerialBase) -> list:

@@ -72,8 +72,17 @@ __all__ = [
     "main",
 ]
 
-UNITS_M = {"millimeters": 1e-3, "millimetres": 1e-3, "mm": 1e-3, "centimeters": 1e-2, "centimetres": 1e-2,
-           "cm": 1e-2, "meters": 1.0, "metres": 1.0, "m": 1.0}
+UNITS_M = {
+    "millimeters": 1e-3,
+    "millimetres": 1e-3,
+    "mm": 1e-3,
+    "centimeters": 1e-2,
+    "centimetres": 1e-2,
+    "cm": 1e-2,
+    "meters": 1.0,
+    "metres": 1.0,
+    "m": 1.0,
+}
 HEADER_LABELS = ("Type", "Name", "ID", "Parent")
 
 
@@ -205,8 +214,9 @@ def parse_motive_csv(text: str, source: str = "<motive>") -> MotiveTake:
     meta = {head[k].strip(): head[k + 1].strip() for k in range(0, len(head) - 1, 2) if head[k].strip()}
     unit_name = meta.get("Length Units", "Meters").strip().lower()
     if unit_name not in UNITS_M:
-        raise MocapError(f"{source}:1: Length Units {meta.get('Length Units')!r} not understood "
-                         f"(Millimeters, Centimeters or Meters)")
+        raise MocapError(
+            f"{source}:1: Length Units {meta.get('Length Units')!r} not understood (Millimeters, Centimeters or Meters)"
+        )
     scale = UNITS_M[unit_name]
     rot_type = meta.get("Rotation Type", "Quaternion").strip()
     header: dict[str, list[str]] = {}
@@ -251,8 +261,7 @@ def parse_motive_csv(text: str, source: str = "<motive>") -> MotiveTake:
     frame = np.empty(T, int)
     t = np.empty(T)
     vals = np.full((T, ncol), np.nan)
-    numeric_cols = [j for j in range(2, ncol) if axis_row[j].strip() not in ("TimeCode", "")
-                    or kinds[j].strip()]
+    numeric_cols = [j for j in range(2, ncol) if axis_row[j].strip() not in ("TimeCode", "") or kinds[j].strip()]
     for r, (n, cells) in enumerate(rows):
         try:
             frame[r] = int(cells[0])
@@ -266,8 +275,9 @@ def parse_motive_csv(text: str, source: str = "<motive>") -> MotiveTake:
                     try:
                         vals[r, j] = float(c)
                     except ValueError:
-                        raise MocapError(f"{source}:{n}: column {j + 1} ({names[j] or '?'} {axis_row[j]}): "
-                                         f"not a number: {c!r}") from None
+                        raise MocapError(
+                            f"{source}:{n}: column {j + 1} ({names[j] or '?'} {axis_row[j]}): not a number: {c!r}"
+                        ) from None
     if T > 1 and np.any(np.diff(t) <= 0):
         bad = int(np.flatnonzero(np.diff(t) <= 0)[0]) + 1
         raise MocapError(f"{source}:{rows[bad][0]}: time does not increase ({t[bad - 1]} -> {t[bad]})")
@@ -436,8 +446,9 @@ def fit_rigid_transform(src, dst) -> tuple[np.ndarray, np.ndarray]:
     return R, cb - R @ ca
 
 
-def calibration_from_body(take: MotiveTake, name: str, axes: str = "y-up",
-                          offset_m=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+def calibration_from_body(
+    take: MotiveTake, name: str, axes: str = "y-up", offset_m=(0.0, 0.0, 0.0)
+) -> tuple[np.ndarray, np.ndarray]:
     """The calibration from a rigid body on the robot's base (its mean pose over the take).
 
     The body's axes must be along the robot's after the axis mapping (Motive's "reset
@@ -481,6 +492,7 @@ def calibration_from_body(take: MotiveTake, name: str, axes: str = "y-up",
 # ---------------------------------------------------------------------------------------------
 # time
 # ---------------------------------------------------------------------------------------------
+
 
 def resample(t_src, x_src, t_dst, max_gap_s: float = 0.05) -> np.ndarray:
     """Linear interpolation of x_src (T, D) at t_dst, NaN inside gaps longer than ``max_gap_s``.
@@ -565,6 +577,7 @@ def estimate_time_offset(t_obs, p_obs, t_mocap, p_mocap, max_lag_s: float = 2.0,
 # the observer's output and the table
 # ---------------------------------------------------------------------------------------------
 
+
 def read_pose_csv(path_or_text) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Read ``softtwin observe``'s output: (t (T,) [s], tip (T, 3) [m], platforms (T, M, 3) [m]).
 
@@ -588,8 +601,11 @@ def read_pose_csv(path_or_text) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     col = {h: k for k, h in enumerate(head)}
     tip = np.stack([data[:, col[f"tip_{a}_mm"]] for a in "xyz"], axis=1) * 1e-3
     M = sum(1 for h in head if re.fullmatch(r"m\d+_x_mm", h))
-    plats = np.stack([np.stack([data[:, col[f"m{i + 1}_{a}_mm"]] for a in "xyz"], axis=1)
-                      for i in range(M)], axis=1) * 1e-3 if M else np.zeros((len(data), 0, 3))
+    plats = (
+        np.stack([np.stack([data[:, col[f"m{i + 1}_{a}_mm"]] for a in "xyz"], axis=1) for i in range(M)], axis=1) * 1e-3
+        if M
+        else np.zeros((len(data), 0, 3))
+    )
     return data[:, 0], tip, plats
 
 
@@ -617,8 +633,17 @@ class Comparison:
     time_offset_s: float
 
 
-def compare(t_obs, p_obs, t_mocap, p_mocap, *, period_s: float | None = 0.1, time_offset_s: float = 0.0,
-            max_gap_s: float = 0.05, start_s: float | None = None) -> Comparison:
+def compare(
+    t_obs,
+    p_obs,
+    t_mocap,
+    p_mocap,
+    *,
+    period_s: float | None = 0.1,
+    time_offset_s: float = 0.0,
+    max_gap_s: float = 0.05,
+    start_s: float | None = None,
+) -> Comparison:
     """The paper's table for an observer's positions against mocap positions (robot frame, m).
 
     Parameters
@@ -652,8 +677,9 @@ def compare(t_obs, p_obs, t_mocap, p_mocap, *, period_s: float | None = 0.1, tim
     ok = np.all(np.isfinite(truth), axis=1) & np.all(np.isfinite(est), axis=1)
     if ok.sum() < 2:
         raise MocapError("compare: fewer than 2 common instants (check the time offset and the body name)")
-    return Comparison(t_s[ok], est[ok], truth[ok], error_table(est[ok], truth[ok]), int((~ok).sum()),
-                      float(time_offset_s))
+    return Comparison(
+        t_s[ok], est[ok], truth[ok], error_table(est[ok], truth[ok]), int((~ok).sum()), float(time_offset_s)
+    )
 
 
 def format_comparison(cmp: Comparison, robot_length_m: float | None = None, title: str = "") -> str:
@@ -669,13 +695,16 @@ def format_comparison(cmp: Comparison, robot_length_m: float | None = None, titl
         First words of the header (default "observer vs motion capture").
     """
     head = title or "observer vs motion capture"
-    return (f"{head}: {cmp.t.size} instants ({cmp.skipped} left out), time offset {cmp.time_offset_s + 0.0:+.3f} s\n"
-            + format_table(cmp.table, robot_length_m))
+    return (
+        f"{head}: {cmp.t.size} instants ({cmp.skipped} left out), time offset {cmp.time_offset_s + 0.0:+.3f} s\n"
+        + format_table(cmp.table, robot_length_m)
+    )
 
 
 # ---------------------------------------------------------------------------------------------
 # command line
 # ---------------------------------------------------------------------------------------------
+
 
 def register(subparsers) -> argparse.ArgumentParser:
     """Add the ``mocap`` subcommand to ``softtwin``'s subparsers.
@@ -685,9 +714,12 @@ def register(subparsers) -> argparse.ArgumentParser:
     subparsers : argparse._SubParsersAction
         What ``ArgumentParser.add_subparsers`` returned.
     """
-    p = subparsers.add_parser("mocap", help="compare an observer's output with an OptiTrack Motive CSV take",
-                              description="Read a Motive CSV export, put a tracked body into the robot's "
-                              "frame and print the paper's error table against `softtwin observe`'s output.")
+    p = subparsers.add_parser(
+        "mocap",
+        help="compare an observer's output with an OptiTrack Motive CSV take",
+        description="Read a Motive CSV export, put a tracked body into the robot's "
+        "frame and print the paper's error table against `softtwin observe`'s output.",
+    )
     _arguments(p)
     p.set_defaults(func=_cmd)
     return p
@@ -697,14 +729,21 @@ def _arguments(p) -> None:
     p.add_argument("take", help="Motive CSV export")
     p.add_argument("observed", help="`softtwin observe` output CSV (t_s,...,tip_z_mm)")
     p.add_argument("--body", default=None, help="tracked tip body or marker (default: the first rigid body)")
-    p.add_argument("--platform", type=int, default=None, metavar="I",
-                   help="compare upper platform I instead of the tip")
+    p.add_argument(
+        "--platform", type=int, default=None, metavar="I", help="compare upper platform I instead of the tip"
+    )
     p.add_argument("--axes", default="y-up", help="Motive axis convention: y-up (default), z-up or e.g. x,-z,y")
     p.add_argument("--base", metavar="BODY", help="rigid body on the robot base (its pose = the robot frame)")
-    p.add_argument("--calibration", metavar="FILE",
-                   help="4x4 matrix (whitespace/commas) mapping Z-up mocap to the robot frame [m]")
-    p.add_argument("--time-offset-s", type=float, default=None, metavar="S",
-                   help="mocap time = observer time + S (default: estimated)")
+    p.add_argument(
+        "--calibration", metavar="FILE", help="4x4 matrix (whitespace/commas) mapping Z-up mocap to the robot frame [m]"
+    )
+    p.add_argument(
+        "--time-offset-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="mocap time = observer time + S (default: estimated)",
+    )
     p.add_argument("--period-s", type=float, default=0.1, help="sampling period (default 0.1 s, as the paper)")
     p.add_argument("--start-s", type=float, default=None, help="leave out observer times before S")
     p.add_argument("--max-gap-s", type=float, default=0.05, help="longest occlusion interpolated (default 0.05 s)")
@@ -727,8 +766,16 @@ def _cmd(args) -> int:
     offset = args.time_offset_s
     if offset is None:
         offset = estimate_time_offset(t_obs, p_obs, take.t, p_m)
-    cmp = compare(t_obs, p_obs, take.t, p_m, period_s=args.period_s, time_offset_s=offset,
-                  max_gap_s=args.max_gap_s, start_s=args.start_s)
+    cmp = compare(
+        t_obs,
+        p_obs,
+        take.t,
+        p_m,
+        period_s=args.period_s,
+        time_offset_s=offset,
+        max_gap_s=args.max_gap_s,
+        start_s=args.start_s,
+    )
     length = None
     if args.robot:
         from .robot import load_robot

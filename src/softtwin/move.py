@@ -40,8 +40,17 @@ from .robot import Robot
 if TYPE_CHECKING:
     from .observers import Estimate
 
-__all__ = ["TARE_S", "NEGATIVE_VALUE_OPTIONS", "SensorFeed", "SimSession", "MoveResult", "parse_target_mm",
-           "register", "run", "main"]
+__all__ = [
+    "TARE_S",
+    "NEGATIVE_VALUE_OPTIONS",
+    "SensorFeed",
+    "SimSession",
+    "MoveResult",
+    "parse_target_mm",
+    "register",
+    "run",
+    "main",
+]
 
 #: The twin is observed this long before a move starts [s].
 PREROLL_S = 3.0
@@ -144,8 +153,9 @@ class SensorFeed:
         self._estimate = None
         if math.isfinite(self.t_raw):
             tof = old.filtered_readings(fallback=self.tof_raw)  # not one noisy reading
-            self._estimate = self.observer.update(self.t_raw, tof=tof,
-                                                  roll=self.roll_raw.copy(), pitch=self.pitch_raw.copy())
+            self._estimate = self.observer.update(
+                self.t_raw, tof=tof, roll=self.roll_raw.copy(), pitch=self.pitch_raw.copy()
+            )
 
     def estimate(self, now_s: float):
         """The latest estimate, ``valid`` only when every sensor is OK and fresh (None before any).
@@ -241,9 +251,17 @@ class SimSession:
         IMU calibration window at the start, the twin resting straight (capped at ``preroll_s``; 0: none).
     """
 
-    def __init__(self, robot: Robot, seed: int = 0, controller: str = "model", loop_args: dict | None = None,
-                 sim_args: dict | None = None, preroll_s: float = PREROLL_S, device_args: dict | None = None,
-                 tare_s: float = TARE_S):
+    def __init__(
+        self,
+        robot: Robot,
+        seed: int = 0,
+        controller: str = "model",
+        loop_args: dict | None = None,
+        sim_args: dict | None = None,
+        preroll_s: float = PREROLL_S,
+        device_args: dict | None = None,
+        tare_s: float = TARE_S,
+    ):
         from .observers import make_observer
         from .server.sim import default_sim_baud, default_sim_tx_buffer
         from .twin.clock import VirtualClock
@@ -256,10 +274,14 @@ class SimSession:
         self.feed = SensorFeed(robot, make_observer("cc", robot, min(tare_s, preroll_s)))
         device_args = dict(device_args or {})
         # the line speed and transmit buffer that fit the robot's 50 Hz telemetry, as `serve --sim`
-        fw = {"baud": default_sim_baud(robot), "tx_buffer_bytes": default_sim_tx_buffer(robot),
-              **device_args.pop("firmware_args", {})}
-        self.device = VirtualDevice(robot, seed, self.clock, sim=sim, on_telemetry=self.feed.on_sample,
-                                    firmware_args=fw, **device_args)
+        fw = {
+            "baud": default_sim_baud(robot),
+            "tx_buffer_bytes": default_sim_tx_buffer(robot),
+            **device_args.pop("firmware_args", {}),
+        }
+        self.device = VirtualDevice(
+            robot, seed, self.clock, sim=sim, on_telemetry=self.feed.on_sample, firmware_args=fw, **device_args
+        )
         if not self.device.open():
             raise RuntimeError(f"virtual device: no handshake ({self.device.last_error})")
         cls = {"model": ClosedLoop, "pid": PIDLoop}[controller]
@@ -315,7 +337,8 @@ class SimSession:
             raise RobotError(
                 f"set_geometry: modules: the connected robot has {info.modules} modules with "
                 f"{','.join(map(str, info.actuators))} actuators; the description has "
-                f"{robot.n_modules} with {','.join(map(str, robot.actuator_counts))}")
+                f"{robot.n_modules} with {','.join(map(str, robot.actuator_counts))}"
+            )
         self.robot = robot
         self.feed.replace_observer(robot)
         self.loop = self._loop_cls(robot, self.device, **self._loop_args)
@@ -371,8 +394,9 @@ class SimSession:
         k = self.robot.n_modules if platform is None else platform - 1
         return float(np.linalg.norm(pose.platform(k) - np.asarray(target_m, float)))
 
-    def move(self, target_m, platform: int | None = None, settle_after_s: float = 0.0,
-             period_s: float = LOOP_PERIOD_S) -> MoveResult:
+    def move(
+        self, target_m, platform: int | None = None, settle_after_s: float = 0.0, period_s: float = LOOP_PERIOD_S
+    ) -> MoveResult:
         """One move: start, update every ``period_s`` until it ends; optionally keep running
         ``settle_after_s`` to measure the drift after the end.
 
@@ -410,8 +434,18 @@ class SimSession:
         if settle_after_s > 0:
             self.run_for(settle_after_s, period_s)
             after = self.true_error(target_m, platform)
-        return MoveResult(status.mode == "reached", status.elapsed_s, true_err, status.error_m, status.pulses,
-                          status, status.reason, after, lmax, lmin)
+        return MoveResult(
+            status.mode == "reached",
+            status.elapsed_s,
+            true_err,
+            status.error_m,
+            status.pulses,
+            status,
+            status.reason,
+            after,
+            lmax,
+            lmin,
+        )
 
 
 def parse_target_mm(text: str) -> np.ndarray:
@@ -456,17 +490,28 @@ def register(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument("--sim", action="store_true", help="run on the digital twin (required: no real robot here)")
     p.add_argument("--robot", help="robot description (TOML; default robots/peter.toml)")
-    p.add_argument("--target-mm", required=True, metavar="X,Y,Z",
-                   help="target position in the world frame [mm], e.g. -5,3,108")
-    p.add_argument("--platform", type=int, default=None, metavar="N",
-                   help="upper platform of module N (1..M); default the tip")
+    p.add_argument(
+        "--target-mm", required=True, metavar="X,Y,Z", help="target position in the world frame [mm], e.g. -5,3,108"
+    )
+    p.add_argument(
+        "--platform", type=int, default=None, metavar="N", help="upper platform of module N (1..M); default the tip"
+    )
     p.add_argument("--tolerance-mm", type=float, default=3.0, metavar="T", help="tolerance [mm] (default 3)")
     p.add_argument("--timeout-s", type=float, default=30.0, metavar="S", help="time-out [s] (default 30)")
     p.add_argument("--seed", type=int, default=0, help="twin seed (default 0)")
-    p.add_argument("--tare-s", type=float, default=TARE_S, metavar="S",
-                   help=f"IMU calibration window at the start, the twin resting straight (default {TARE_S}; 0: none)")
-    p.add_argument("--controller", choices=("model", "pid"), default="model",
-                   help="model (default: feed-forward + feedback) or pid (the paper's)")
+    p.add_argument(
+        "--tare-s",
+        type=float,
+        default=TARE_S,
+        metavar="S",
+        help=f"IMU calibration window at the start, the twin resting straight (default {TARE_S}; 0: none)",
+    )
+    p.add_argument(
+        "--controller",
+        choices=("model", "pid"),
+        default="model",
+        help="model (default: feed-forward + feedback) or pid (the paper's)",
+    )
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.set_defaults(func=run)
     return p
@@ -504,8 +549,13 @@ def run(args) -> int:
         return bad(str(e))
     if args.platform is not None and not 1 <= args.platform <= robot.n_modules:
         return bad(f"--platform: expected 1..{robot.n_modules} (omit it for the tip), got {args.platform}")
-    session = SimSession(robot, args.seed, args.controller,
-                         {"tolerance_m": args.tolerance_mm * 1e-3, "timeout_s": args.timeout_s}, tare_s=args.tare_s)
+    session = SimSession(
+        robot,
+        args.seed,
+        args.controller,
+        {"tolerance_m": args.tolerance_mm * 1e-3, "timeout_s": args.timeout_s},
+        tare_s=args.tare_s,
+    )
     result = session.move(target, args.platform)
     if args.json:
         print(json.dumps(result.as_json()))
@@ -516,8 +566,11 @@ def run(args) -> int:
             print(f"not started: {result.start_reason}")
         else:
             verdict = "reached" if result.reached else f"NOT reached ({result.status.mode}: {result.status.reason})"
-            print(f"{where} {verdict} in {d['time_s']:.2f} s simulated, {d['pulses']} pulses; "
-                  f"true error {d['true_error_mm']:.2f} mm, observed {d['observed_error_mm'] if d['observed_error_mm'] is not None else float('nan'):.2f} mm")
+            print(
+                f"{where} {verdict} in {d['time_s']:.2f} s simulated, {d['pulses']} pulses; "
+                f"true error {d['true_error_mm']:.2f} mm, observed "
+                f"{d['observed_error_mm'] if d['observed_error_mm'] is not None else float('nan'):.2f} mm"
+            )
     return 0 if result.reached else 1
 
 

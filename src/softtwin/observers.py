@@ -276,8 +276,12 @@ class Observer:
         chain = self._chain
         rows = kin.sensor_inputs_1(h, self.roll, self.pitch) if chain is not None else None
         pose = chain.pose(rows) if chain is not None and rows is not None else self.model_1(h, self.roll, self.pitch)
-        valid = bool(np.all(np.isfinite(h)) and np.all(np.isfinite(self.roll)) and np.all(np.isfinite(self.pitch))
-                     and not self.tof_implausible.any())
+        valid = bool(
+            np.all(np.isfinite(h))
+            and np.all(np.isfinite(self.roll))
+            and np.all(np.isfinite(self.pitch))
+            and not self.tof_implausible.any()
+        )
         return Estimate(self.t, pose, h, self.roll.copy(), self.pitch.copy(), valid, self.tof_implausible.copy())
 
     # --- offline -----------------------------------------------------------------------------
@@ -463,4 +467,12 @@ def make_observer(name: str, robot: Robot, tare_s: float = 0.0) -> Observer:
     return cls(robot, tare_s=tare_s)
 
 
-__all__ = ["CurvatureObserver", "DEFAULT_OBSERVER", "Estimate", "OBSERVERS", "Observer", "RigidObserver", "make_observer"]
+__all__ = [
+    "CurvatureObserver",
+    "DEFAULT_OBSERVER",
+    "Estimate",
+    "OBSERVERS",
+    "Observer",
+    "RigidObserver",
+    "make_observer",
+]

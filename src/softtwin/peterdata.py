@@ -353,7 +353,11 @@ def load_step_response(path: str | os.PathLike, vent_ratio: float = VENT_RATIO) 
     if stale.any():
         k = int(stale.sum())
         issues.append(
-            LineIssue(int(line[0]), "", f"{k} stale buffered readings at the start (lines {line[0]}-{line[k - 1]}), kept but flagged")
+            LineIssue(
+                int(line[0]),
+                "",
+                f"{k} stale buffered readings at the start (lines {line[0]}-{line[k - 1]}), kept but flagged",
+            )
         )
     # the port may be opened mid-line: a first line that disagrees wildly with the readings
     # after it was cut (the file's ``9``), whatever its other fields say
@@ -362,8 +366,11 @@ def load_step_response(path: str | os.PathLike, vent_ratio: float = VENT_RATIO) 
         ref = float(np.median(tof_mm[1:11]))
         if abs(tof_mm[0] - ref) > max(10.0, 0.3 * ref):
             issues.append(
-                LineIssue(int(line[0]), _clip_text(lines[line[0] - 1]),
-                          f"truncated first line (reading {tof_mm[0]:g} mm, ~{ref:g} mm after it), flagged stale")
+                LineIssue(
+                    int(line[0]),
+                    _clip_text(lines[line[0] - 1]),
+                    f"truncated first line (reading {tof_mm[0]:g} mm, ~{ref:g} mm after it), flagged stale",
+                )
             )
             stale[0] = True
 
@@ -377,10 +384,22 @@ def load_step_response(path: str | os.PathLike, vent_ratio: float = VENT_RATIO) 
     vent_dur = -d_v * vent_ratio
     for r, d in zip(r_in, d_in):
         if d <= 0:
-            issues.append(LineIssue(int(line[idx[r]]), _clip_text(lines[line[idx[r]] - 1]), f"inflate command without a positive cumulative step ({d * 1000:g} ms)"))
+            issues.append(
+                LineIssue(
+                    int(line[idx[r]]),
+                    _clip_text(lines[line[idx[r]] - 1]),
+                    f"inflate command without a positive cumulative step ({d * 1000:g} ms)",
+                )
+            )
     for r, d in zip(r_v, d_v):
         if d >= 0:
-            issues.append(LineIssue(int(line[idx[r]]), _clip_text(lines[line[idx[r]] - 1]), f"vent command without a negative cumulative step ({d * 1000:g} ms)"))
+            issues.append(
+                LineIssue(
+                    int(line[idx[r]]),
+                    _clip_text(lines[line[idx[r]] - 1]),
+                    f"vent command without a negative cumulative step ({d * 1000:g} ms)",
+                )
+            )
     # the cumulative column must only change on a command row
     cmd_rows = set(r_in) | set(r_v)
     dc = np.diff(cuml)
@@ -595,7 +614,9 @@ def load_camera_heights(path: str | os.PathLike, fps: float = 30.0) -> CameraHei
     width = max(set(widths), key=widths.count) if widths else 1
     for n, raw, parts in parsed:
         if len(parts) > width:
-            issues.append(LineIssue(n, _clip_text(raw), f"{len(parts) - width} stray cell(s) beyond column {width} ignored"))
+            issues.append(
+                LineIssue(n, _clip_text(raw), f"{len(parts) - width} stray cell(s) beyond column {width} ignored")
+            )
             parts = parts[:width]
         vals = [(_parse_float(p) if p else np.nan) for p in parts]
         nums = [v for v in vals if v is not None]

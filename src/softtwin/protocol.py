@@ -27,31 +27,95 @@ import binascii
 import enum
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, ClassVar, Union
+from typing import ClassVar
 
 __all__ = [
     # constants
-    "PROTOCOL_VERSION", "MAX_LINE", "MAX_FIELD", "SEQ_MOD", "SEQ_WINDOW", "VENT_RATIO",
-    "DEFAULT_PULSE_MAX_MS", "DEFAULT_FILL_MAX_MS", "DEFAULT_WATCHDOG_MS",
-    "RATE_MIN_HZ", "RATE_MAX_HZ", "DEFAULT_RATE_HZ", "T_MS_MOD",
-    "TOO_LONG", "NON_PRINTABLE", "NO_CHECKSUM", "BAD_CHECKSUM_FORMAT", "BAD_CHECKSUM", "GRAMMAR",
+    "PROTOCOL_VERSION",
+    "MAX_LINE",
+    "MAX_FIELD",
+    "SEQ_MOD",
+    "SEQ_WINDOW",
+    "VENT_RATIO",
+    "DEFAULT_PULSE_MAX_MS",
+    "DEFAULT_FILL_MAX_MS",
+    "DEFAULT_WATCHDOG_MS",
+    "RATE_MIN_HZ",
+    "RATE_MAX_HZ",
+    "DEFAULT_RATE_HZ",
+    "T_MS_MOD",
+    "TOO_LONG",
+    "NON_PRINTABLE",
+    "NO_CHECKSUM",
+    "BAD_CHECKSUM_FORMAT",
+    "BAD_CHECKSUM",
+    "GRAMMAR",
     "FRAMING_REASONS",
-    "UNKNOWN", "SYNTAX", "RANGE", "LIMIT", "FAULT", "STALE", "NAK_REASONS",
-    "Fault", "FAULT_ESTOP", "FAULT_ESTOP_INPUT", "FAULT_WATCHDOG", "FAULT_SENSOR",
+    "UNKNOWN",
+    "SYNTAX",
+    "RANGE",
+    "LIMIT",
+    "FAULT",
+    "STALE",
+    "NAK_REASONS",
+    "Fault",
+    "FAULT_ESTOP",
+    "FAULT_ESTOP_INPUT",
+    "FAULT_WATCHDOG",
+    "FAULT_SENSOR",
     "FAULT_FILL_LIMIT",
-    "TofStatus", "ImuStatus", "RESET_CAUSES", "VALVE_CLOSED", "VALVE_INFLATING", "VALVE_VENTING",
-    "HOST_VERBS", "FIRMWARE_VERBS",
+    "TofStatus",
+    "ImuStatus",
+    "RESET_CAUSES",
+    "VALVE_CLOSED",
+    "VALVE_INFLATING",
+    "VALVE_VENTING",
+    "HOST_VERBS",
+    "FIRMWARE_VERBS",
     # framing
-    "crc16", "seal", "encode", "Frame", "FrameError", "parse_line", "LineAssembler",
+    "crc16",
+    "seal",
+    "encode",
+    "Frame",
+    "FrameError",
+    "parse_line",
+    "LineAssembler",
     # typed frames
-    "HelloFrame", "HbFrame", "InfFrame", "VntFrame", "CloseFrame", "EstopFrame", "ResetFrame",
-    "RateFrame", "BootFrame", "VerFrame", "AckFrame", "NakFrame", "TofFrame", "ImuFrame",
-    "StaFrame", "Command", "FirmwareFrame", "HOST_FRAME_TYPES", "FIRMWARE_FRAME_TYPES",
+    "HelloFrame",
+    "HbFrame",
+    "InfFrame",
+    "VntFrame",
+    "CloseFrame",
+    "EstopFrame",
+    "ResetFrame",
+    "RateFrame",
+    "BootFrame",
+    "VerFrame",
+    "AckFrame",
+    "NakFrame",
+    "TofFrame",
+    "ImuFrame",
+    "StaFrame",
+    "Command",
+    "FirmwareFrame",
+    "HOST_FRAME_TYPES",
+    "FIRMWARE_FRAME_TYPES",
     # semantics
-    "RobotLimits", "Refusal", "decode_command", "decode_firmware", "decode_frame",
-    "SeqWindow", "NEW", "DUPLICATE", "SeqGapCounter", "seq_next", "seq_delta",
-    "Answer", "CommandGate",
+    "RobotLimits",
+    "Refusal",
+    "decode_command",
+    "decode_firmware",
+    "decode_frame",
+    "SeqWindow",
+    "NEW",
+    "DUPLICATE",
+    "SeqGapCounter",
+    "seq_next",
+    "seq_delta",
+    "Answer",
+    "CommandGate",
 ]
 
 # --------------------------------------------------------------------------- constants
@@ -87,8 +151,7 @@ NO_CHECKSUM = "NO_CHECKSUM"
 BAD_CHECKSUM_FORMAT = "BAD_CHECKSUM_FORMAT"
 BAD_CHECKSUM = "BAD_CHECKSUM"
 GRAMMAR = "GRAMMAR"
-FRAMING_REASONS = (TOO_LONG, NON_PRINTABLE, NO_CHECKSUM, BAD_CHECKSUM_FORMAT, BAD_CHECKSUM,
-                   GRAMMAR)
+FRAMING_REASONS = (TOO_LONG, NON_PRINTABLE, NO_CHECKSUM, BAD_CHECKSUM_FORMAT, BAD_CHECKSUM, GRAMMAR)
 
 # Refusal reasons (NAK), also used by decode_firmware's FrameError for semantic errors.
 UNKNOWN = "UNKNOWN"
@@ -103,11 +166,11 @@ NAK_REASONS = (UNKNOWN, SYNTAX, RANGE, LIMIT, FAULT, STALE)
 class Fault(enum.IntFlag):
     """Bits of ``STA faults``."""
 
-    ESTOP = 0x1          #: latched by ESTOP or the emergency-stop input; cleared by RESET
-    ESTOP_INPUT = 0x2    #: the emergency-stop input is pressed now
-    WATCHDOG = 0x4       #: no valid host frame for watchdog_ms; all valves closed
-    SENSOR = 0x8         #: at least one TOF or IMU is not OK
-    FILL_LIMIT = 0x10    #: at least one actuator reached fill_max_ms
+    ESTOP = 0x1  #: latched by ESTOP or the emergency-stop input; cleared by RESET
+    ESTOP_INPUT = 0x2  #: the emergency-stop input is pressed now
+    WATCHDOG = 0x4  #: no valid host frame for watchdog_ms; all valves closed
+    SENSOR = 0x8  #: at least one TOF or IMU is not OK
+    FILL_LIMIT = 0x10  #: at least one actuator reached fill_max_ms
 
 
 FAULT_ESTOP = Fault.ESTOP
@@ -154,8 +217,7 @@ _CRC_RE = re.compile(rb"[0-9A-F]{4}")
 _VERB_RE = re.compile(r"[A-Z]{2,5}")
 _SEQ_RE = re.compile(r"0|[1-9][0-9]{0,4}")
 _FIELD_RE = re.compile(r"[\x21-\x29\x2B-\x7E]{1,%d}" % MAX_FIELD)
-_BODY_RE = re.compile(
-    rb"([A-Z]{2,5}) (0|[1-9][0-9]{0,4})((?: [\x21-\x29\x2B-\x7E]{1,%d})*)" % MAX_FIELD)
+_BODY_RE = re.compile(rb"([A-Z]{2,5}) (0|[1-9][0-9]{0,4})((?: [\x21-\x29\x2B-\x7E]{1,%d})*)" % MAX_FIELD)
 _INT_RE = re.compile(r"0|-?[1-9][0-9]*")
 _HEX_RE = re.compile(r"[0-9A-F]{1,4}")
 _VALVES_RE = re.compile(r"[-IV]+")
@@ -229,7 +291,8 @@ def encode(verb: str, seq: int, *fields: object) -> bytes:
         if not isinstance(text, str) or not _FIELD_RE.fullmatch(text):
             raise ValueError(
                 f"encode: field {i} of {verb} ({f!r}) is not 1..{MAX_FIELD} printable ASCII "
-                "characters without space or '*'")
+                "characters without space or '*'"
+            )
         parts.append(text)
     line = seal(" ".join(parts))
     if len(line) > MAX_LINE:
@@ -259,8 +322,7 @@ class FrameError(ValueError):
         self.line = bytes(line) if line is not None else b""
         self.detail = detail
         shown = self.line if len(self.line) <= 200 else self.line[:200] + b"..."
-        super().__init__(f"{reason}: {detail} in line {shown!r}" if detail
-                         else f"{reason} in line {shown!r}")
+        super().__init__(f"{reason}: {detail} in line {shown!r}" if detail else f"{reason} in line {shown!r}")
 
     def __reduce__(self):  # picklable despite the custom __init__
         return (type(self), (self.reason, self.line, self.detail))
@@ -331,10 +393,11 @@ def parse_line(line: bytes) -> Frame:
     star = content.rfind(b"*")
     if star < 0:
         raise FrameError(NO_CHECKSUM, line, "no '*' before the checksum")
-    crc_txt = content[star + 1:]
+    crc_txt = content[star + 1 :]
     if not _CRC_RE.fullmatch(crc_txt):
-        raise FrameError(BAD_CHECKSUM_FORMAT, line,
-                         f"checksum {crc_txt.decode('ascii')!r} is not 4 upper-case hex digits")
+        raise FrameError(
+            BAD_CHECKSUM_FORMAT, line, f"checksum {crc_txt.decode('ascii')!r} is not 4 upper-case hex digits"
+        )
     body = content[:star]
     got, want = int(crc_txt, 16), crc16(body)
     if got != want:
@@ -447,7 +510,7 @@ class LineAssembler:
                 buf.clear()
                 self.oversized += 1
             else:
-                buf += data[start:nl + 1]
+                buf += data[start : nl + 1]
                 out.append(bytes(buf))
                 buf.clear()
                 self.lines += 1
@@ -457,11 +520,13 @@ class LineAssembler:
 
 # --------------------------------------------------------------------------- helpers
 
+
 def _int(frame: Frame, i: int, name: str, lo: int | None = None, hi: int | None = None) -> int:
     text = frame.fields[i]
     if not _INT_RE.fullmatch(text):
-        raise _Bad(SYNTAX, f"{frame.verb} field {i} ({name}) {text!r} is not a decimal integer "
-                           "(no leading zeros, no '+')")
+        raise _Bad(
+            SYNTAX, f"{frame.verb} field {i} ({name}) {text!r} is not a decimal integer (no leading zeros, no '+')"
+        )
     v = int(text)
     if (lo is not None and v < lo) or (hi is not None and v > hi):
         raise _Bad(RANGE, f"{frame.verb} {name} {v} outside {lo}..{hi}")
@@ -472,8 +537,7 @@ def _int_list(frame: Frame, i: int, name: str, lo: int, hi: int) -> tuple[int, .
     text = frame.fields[i]
     parts = text.split(",")
     if not all(_INT_RE.fullmatch(p) for p in parts):
-        raise _Bad(SYNTAX, f"{frame.verb} field {i} ({name}) {text!r} is not a comma list of "
-                           "decimal integers")
+        raise _Bad(SYNTAX, f"{frame.verb} field {i} ({name}) {text!r} is not a comma list of decimal integers")
     vals = tuple(int(p) for p in parts)
     for v in vals:
         if not lo <= v <= hi:
@@ -490,11 +554,11 @@ class _Bad(Exception):
 
 def _count(frame: Frame, n: int) -> None:
     if len(frame.fields) != n:
-        raise _Bad(SYNTAX, f"{frame.verb} takes {n} field{'s' if n != 1 else ''} after seq, "
-                           f"got {len(frame.fields)}")
+        raise _Bad(SYNTAX, f"{frame.verb} takes {n} field{'s' if n != 1 else ''} after seq, got {len(frame.fields)}")
 
 
 # --------------------------------------------------------------------------- typed frames
+
 
 class _Typed:
     """Mixin of the typed frames: ``VERB``, ``wire_fields()``, ``frame()``, ``encode()``."""
@@ -655,8 +719,7 @@ class _Pulse(_Typed):
     @classmethod
     def _from(cls, frame: Frame):
         _count(frame, 3)
-        return cls(frame.seq, _int(frame, 0, "module"), _int(frame, 1, "actuator"),
-                   _int(frame, 2, "ms"))
+        return cls(frame.seq, _int(frame, 0, "module"), _int(frame, 1, "actuator"), _int(frame, 2, "ms"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -810,15 +873,21 @@ class VerFrame(_Typed):
         return self.watchdog_ms / 1000.0
 
     @property
-    def limits(self) -> "RobotLimits":
+    def limits(self) -> RobotLimits:
         """The robot limits announced by this frame."""
-        return RobotLimits(self.modules, self.actuators, self.pulse_max_ms, self.fill_max_ms,
-                           self.watchdog_ms)
+        return RobotLimits(self.modules, self.actuators, self.pulse_max_ms, self.fill_max_ms, self.watchdog_ms)
 
     def wire_fields(self) -> tuple[object, ...]:
-        return (self.ref, self.proto, self.fw_version, self.modules,
-                ",".join(str(a) for a in self.actuators), self.pulse_max_ms, self.fill_max_ms,
-                self.watchdog_ms)
+        return (
+            self.ref,
+            self.proto,
+            self.fw_version,
+            self.modules,
+            ",".join(str(a) for a in self.actuators),
+            self.pulse_max_ms,
+            self.fill_max_ms,
+            self.watchdog_ms,
+        )
 
     @classmethod
     def _from(cls, frame: Frame):
@@ -829,10 +898,17 @@ class VerFrame(_Typed):
         acts = _int_list(frame, 4, "actuators", 3, 255)
         if len(acts) != modules:
             raise _Bad(SYNTAX, f"VER lists {len(acts)} actuator counts for {modules} modules")
-        return cls(frame.seq, ref, proto, frame.fields[2], modules, acts,
-                   _int(frame, 5, "pulse_max_ms", 1, _U32),
-                   _int(frame, 6, "fill_max_ms", 1, _U32),
-                   _int(frame, 7, "watchdog_ms", 1, _U32))
+        return cls(
+            frame.seq,
+            ref,
+            proto,
+            frame.fields[2],
+            modules,
+            acts,
+            _int(frame, 5, "pulse_max_ms", 1, _U32),
+            _int(frame, 6, "fill_max_ms", 1, _U32),
+            _int(frame, 7, "watchdog_ms", 1, _U32),
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -887,8 +963,7 @@ class NakFrame(_Typed):
         _count(frame, 2)
         ref = _int(frame, 0, "ref", 0, _U16)
         if frame.fields[1] not in NAK_REASONS:
-            raise _Bad(RANGE, f"NAK reason {frame.fields[1]!r} not one of "
-                              f"{', '.join(NAK_REASONS)}")
+            raise _Bad(RANGE, f"NAK reason {frame.fields[1]!r} not one of {', '.join(NAK_REASONS)}")
         return cls(frame.seq, ref, frame.fields[1])
 
 
@@ -938,8 +1013,13 @@ class TofFrame(_Typed):
     @classmethod
     def _from(cls, frame: Frame):
         _count(frame, 4)
-        return cls(frame.seq, _int(frame, 0, "t_ms", 0, _U32), _int(frame, 1, "module", 1, 255),
-                   _int(frame, 2, "mm", 0, _U16), _int(frame, 3, "status", 0, 4))
+        return cls(
+            frame.seq,
+            _int(frame, 0, "t_ms", 0, _U32),
+            _int(frame, 1, "module", 1, 255),
+            _int(frame, 2, "mm", 0, _U16),
+            _int(frame, 3, "status", 0, 4),
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -994,8 +1074,9 @@ class ImuFrame(_Typed):
         return self.t_ms / 1000.0
 
     @classmethod
-    def from_si(cls, seq: int, t_s: float, module: int, roll_rad: float, pitch_rad: float,
-                calib: int = 3, status: int = 0) -> "ImuFrame":
+    def from_si(
+        cls, seq: int, t_s: float, module: int, roll_rad: float, pitch_rad: float, calib: int = 3, status: int = 0
+    ) -> ImuFrame:
         """Build from SI values (for emulators), rounded to the wire's units.
 
         Parameters
@@ -1013,9 +1094,15 @@ class ImuFrame(_Typed):
         status : int
             :class:`ImuStatus` (0: OK).
         """
-        return cls(seq, int(round(t_s * 1000.0)) % T_MS_MOD, module,
-                   int(round(math.degrees(roll_rad) * 100.0)),
-                   int(round(math.degrees(pitch_rad) * 100.0)), calib, status)
+        return cls(
+            seq,
+            int(round(t_s * 1000.0)) % T_MS_MOD,
+            module,
+            int(round(math.degrees(roll_rad) * 100.0)),
+            int(round(math.degrees(pitch_rad) * 100.0)),
+            calib,
+            status,
+        )
 
     def wire_fields(self) -> tuple[object, ...]:
         return (self.t_ms, self.module, self.roll_cdeg, self.pitch_cdeg, self.calib, self.status)
@@ -1023,10 +1110,15 @@ class ImuFrame(_Typed):
     @classmethod
     def _from(cls, frame: Frame):
         _count(frame, 6)
-        return cls(frame.seq, _int(frame, 0, "t_ms", 0, _U32), _int(frame, 1, "module", 1, 255),
-                   _int(frame, 2, "roll_cdeg", -18000, 18000),
-                   _int(frame, 3, "pitch_cdeg", -18000, 18000),
-                   _int(frame, 4, "calib", 0, 3), _int(frame, 5, "status", 0, 2))
+        return cls(
+            frame.seq,
+            _int(frame, 0, "t_ms", 0, _U32),
+            _int(frame, 1, "module", 1, 255),
+            _int(frame, 2, "roll_cdeg", -18000, 18000),
+            _int(frame, 3, "pitch_cdeg", -18000, 18000),
+            _int(frame, 4, "calib", 0, 3),
+            _int(frame, 5, "status", 0, 2),
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -1073,8 +1165,7 @@ class StaFrame(_Typed):
         return self.t_ms / 1000.0
 
     def wire_fields(self) -> tuple[object, ...]:
-        return (self.t_ms, f"{self.faults:X}", self.valves, ",".join(map(str, self.fills)),
-                self.rx_bad)
+        return (self.t_ms, f"{self.faults:X}", self.valves, ",".join(map(str, self.fills)), self.rx_bad)
 
     @classmethod
     def _from(cls, frame: Frame):
@@ -1088,20 +1179,21 @@ class StaFrame(_Typed):
         fills = _int_list(frame, 3, "fills", 0, _U32)
         if len(fills) != len(valves):
             raise _Bad(SYNTAX, f"STA has {len(valves)} valves but {len(fills)} fills")
-        return cls(frame.seq, t_ms, int(frame.fields[1], 16), valves, fills,
-                   _int(frame, 4, "rx_bad", 0, _U32))
+        return cls(frame.seq, t_ms, int(frame.fields[1], 16), valves, fills, _int(frame, 4, "rx_bad", 0, _U32))
 
 
-Command = Union[HelloFrame, HbFrame, InfFrame, VntFrame, CloseFrame, EstopFrame, ResetFrame,
-                RateFrame]
-FirmwareFrame = Union[BootFrame, VerFrame, AckFrame, NakFrame, TofFrame, ImuFrame, StaFrame]
-HOST_FRAME_TYPES: dict[str, type[_Typed]] = {c.VERB: c for c in (
-    HelloFrame, HbFrame, InfFrame, VntFrame, CloseFrame, EstopFrame, ResetFrame, RateFrame)}
-FIRMWARE_FRAME_TYPES: dict[str, type[_Typed]] = {c.VERB: c for c in (
-    BootFrame, VerFrame, AckFrame, NakFrame, TofFrame, ImuFrame, StaFrame)}
+Command = HelloFrame | HbFrame | InfFrame | VntFrame | CloseFrame | EstopFrame | ResetFrame | RateFrame
+FirmwareFrame = BootFrame | VerFrame | AckFrame | NakFrame | TofFrame | ImuFrame | StaFrame
+HOST_FRAME_TYPES: dict[str, type[_Typed]] = {
+    c.VERB: c for c in (HelloFrame, HbFrame, InfFrame, VntFrame, CloseFrame, EstopFrame, ResetFrame, RateFrame)
+}
+FIRMWARE_FRAME_TYPES: dict[str, type[_Typed]] = {
+    c.VERB: c for c in (BootFrame, VerFrame, AckFrame, NakFrame, TofFrame, ImuFrame, StaFrame)
+}
 
 
 # --------------------------------------------------------------------------- semantics
+
 
 @dataclass(frozen=True, slots=True)
 class RobotLimits:
@@ -1127,8 +1219,7 @@ class RobotLimits:
     def __post_init__(self) -> None:
         object.__setattr__(self, "actuators", tuple(int(a) for a in self.actuators))
         if self.modules < 1 or len(self.actuators) != self.modules:
-            raise ValueError(f"RobotLimits: {len(self.actuators)} actuator counts for "
-                             f"{self.modules} modules")
+            raise ValueError(f"RobotLimits: {len(self.actuators)} actuator counts for {self.modules} modules")
         if any(a < 3 for a in self.actuators):
             raise ValueError(f"RobotLimits: actuator counts {self.actuators} must all be >= 3")
         for name in ("pulse_max_ms", "fill_max_ms", "watchdog_ms"):
@@ -1150,7 +1241,7 @@ class RobotLimits:
         actuator : int
             0-based actuator index within the module.
         """
-        return sum(self.actuators[:module - 1]) + actuator
+        return sum(self.actuators[: module - 1]) + actuator
 
     def check_pulse(self, module: int, actuator: int, ms: int) -> str | None:
         """None when the pulse is in range, else a sentence saying what is out of range.
@@ -1390,6 +1481,7 @@ class SeqGapCounter:
 
 # --------------------------------------------------------------------------- firmware gate
 
+
 @dataclass(frozen=True, slots=True)
 class Answer:
     """What the firmware answers to one received line.
@@ -1445,9 +1537,12 @@ class CommandGate:
         Latched faults (ESTOP).
     """
 
-    def __init__(self, limits: RobotLimits | None = None,
-                 fill_ms: Callable[[int, int], float] | None = None,
-                 estop_input: Callable[[], bool] | None = None) -> None:
+    def __init__(
+        self,
+        limits: RobotLimits | None = None,
+        fill_ms: Callable[[int, int], float] | None = None,
+        estop_input: Callable[[], bool] | None = None,
+    ) -> None:
         self.limits = limits or RobotLimits()
         self.window = SeqWindow()
         self._fill_ms = fill_ms or (lambda m, a: 0)

@@ -38,8 +38,9 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -70,56 +71,130 @@ def _obj(title: str, description: str, props: dict, required: tuple = ()) -> dic
     return out
 
 
-_T = {"t_s": {**_NUM, "description": "observer time [s] (firmware sample time, continued across reconnections)"},
-      "host_t_s": {**_NUM, "description": "server monotonic arrival time [s] since the server started"}}
+_T = {
+    "t_s": {**_NUM, "description": "observer time [s] (firmware sample time, continued across reconnections)"},
+    "host_t_s": {**_NUM, "description": "server monotonic arrival time [s] since the server started"},
+}
 
 SOFTTWIN_SCHEMAS: dict[str, dict] = {
-    "softtwin.Robot": _obj("softtwin.Robot", "The robot description in force (TOML keys, _mm)", {
-        "revision": {"type": "integer"}, "robot": {"type": "object"},
-        "source": {"type": "string"},
-        "tare_s": {**_NUM, "description": "IMU calibration window of the observer at the start [s] (0: none)"}},
-        ("revision", "robot")),
-    "softtwin.TofSample": _obj("softtwin.TofSample", "One TOF frame", {
-        "module": {"type": "integer"}, "distance_m": _NUM_OR_NULL, "status": {"type": "integer"},
-        "fw_t_s": {**_NUM, "description": "firmware sample time [s] (unwrapped)"}, **_T,
-        "seq": {"type": ["integer", "null"]}}, ("module", "distance_m", "status", "t_s")),
-    "softtwin.ImuSample": _obj("softtwin.ImuSample", "One IMU frame (n = Rx(roll) Ry(pitch) e_z)", {
-        "module": {"type": "integer"}, "roll_rad": _NUM, "pitch_rad": _NUM,
-        "calib": {"type": "integer"}, "status": {"type": "integer"},
-        "fw_t_s": _NUM, **_T, "seq": {"type": ["integer", "null"]}},
-        ("module", "roll_rad", "pitch_rad", "status", "t_s")),
-    "softtwin.StatusSample": _obj("softtwin.StatusSample", "One STA frame", {
-        "faults": {"type": "integer"}, "fault_names": {"type": "array", "items": {"type": "string"}},
-        "valves": {"type": "string"}, "fills_s": {"type": "array", "items": _NUM},
-        "rx_bad": {"type": "integer"}, "fw_t_s": _NUM, **_T, "seq": {"type": ["integer", "null"]}},
-        ("faults", "valves", "t_s")),
-    "softtwin.ObserverInput": _obj("softtwin.ObserverInput",
-        "One observer update: t [s], TOF readings [m], roll/pitch [rad]; null = no new reading", {
-            "t_s": _NUM, "tof_m": {"type": "array", "items": _NUM_OR_NULL},
+    "softtwin.Robot": _obj(
+        "softtwin.Robot",
+        "The robot description in force (TOML keys, _mm)",
+        {
+            "revision": {"type": "integer"},
+            "robot": {"type": "object"},
+            "source": {"type": "string"},
+            "tare_s": {**_NUM, "description": "IMU calibration window of the observer at the start [s] (0: none)"},
+        },
+        ("revision", "robot"),
+    ),
+    "softtwin.TofSample": _obj(
+        "softtwin.TofSample",
+        "One TOF frame",
+        {
+            "module": {"type": "integer"},
+            "distance_m": _NUM_OR_NULL,
+            "status": {"type": "integer"},
+            "fw_t_s": {**_NUM, "description": "firmware sample time [s] (unwrapped)"},
+            **_T,
+            "seq": {"type": ["integer", "null"]},
+        },
+        ("module", "distance_m", "status", "t_s"),
+    ),
+    "softtwin.ImuSample": _obj(
+        "softtwin.ImuSample",
+        "One IMU frame (n = Rx(roll) Ry(pitch) e_z)",
+        {
+            "module": {"type": "integer"},
+            "roll_rad": _NUM,
+            "pitch_rad": _NUM,
+            "calib": {"type": "integer"},
+            "status": {"type": "integer"},
+            "fw_t_s": _NUM,
+            **_T,
+            "seq": {"type": ["integer", "null"]},
+        },
+        ("module", "roll_rad", "pitch_rad", "status", "t_s"),
+    ),
+    "softtwin.StatusSample": _obj(
+        "softtwin.StatusSample",
+        "One STA frame",
+        {
+            "faults": {"type": "integer"},
+            "fault_names": {"type": "array", "items": {"type": "string"}},
+            "valves": {"type": "string"},
+            "fills_s": {"type": "array", "items": _NUM},
+            "rx_bad": {"type": "integer"},
+            "fw_t_s": _NUM,
+            **_T,
+            "seq": {"type": ["integer", "null"]},
+        },
+        ("faults", "valves", "t_s"),
+    ),
+    "softtwin.ObserverInput": _obj(
+        "softtwin.ObserverInput",
+        "One observer update: t [s], TOF readings [m], roll/pitch [rad]; null = no new reading",
+        {
+            "t_s": _NUM,
+            "tof_m": {"type": "array", "items": _NUM_OR_NULL},
             "roll_rad": {"type": "array", "items": _NUM_OR_NULL},
             "pitch_rad": {"type": "array", "items": _NUM_OR_NULL},
             "epoch": {"type": "integer", "description": "incremented when the observer is reset"},
-            "estimate": {"type": "boolean", "description": "an /estimate follows this update "
-                         "(false: readings fed as they came, estimated with the cycle's last; default true)"}},
-        ("t_s", "tof_m", "roll_rad", "pitch_rad")),
-    "softtwin.Estimate": _obj("softtwin.Estimate", "One observation of the robot (SI)", {
-        "t_s": _NUM, "observer": {"type": "string"}, "valid": {"type": "boolean"},
-        "tip_m": {"oneOf": [_VEC3_M, {"type": "null"}]},
-        "upper_m": {"type": "array", "items": _VEC3_M},
-        "normals": {"type": "array", "items": _VEC3_M},
-        "height_m": {"type": "array", "items": _NUM_OR_NULL},
-        "lengths_m": {"type": "array", "items": _NUM_OR_NULL},
-        "epoch": {"type": "integer"}}, ("t_s", "valid", "tip_m")),
-    "softtwin.Truth": _obj("softtwin.Truth", "The digital twin's true pose (SI), on the observer's time axis", {
-        "t_s": _NUM, "tip_m": _VEC3_M, "upper_m": {"type": "array", "items": _VEC3_M},
-        "lengths_m": {"type": "array", "items": _NUM}}, ("t_s", "tip_m")),
-    "softtwin.Command": _obj("softtwin.Command", "A client message acted on, or a command sent to the robot", {
-        "source": {"enum": ["client", "server"]}, "session": {"type": ["string", "null"]},
-        "type": {"type": "string"}, "message": {"type": "object"},
-        "ok": {"type": "boolean"}, "reason": {"type": "string"}, "t_s": _NUM}, ("source", "type")),
-    "softtwin.Event": _obj("softtwin.Event", "An event of the session", {
-        "kind": {"type": "string"}, "message": {"type": "string"}, "data": {"type": "object"},
-        "t_s": _NUM}, ("kind", "message")),
+            "estimate": {
+                "type": "boolean",
+                "description": "an /estimate follows this update "
+                "(false: readings fed as they came, estimated with the cycle's last; default true)",
+            },
+        },
+        ("t_s", "tof_m", "roll_rad", "pitch_rad"),
+    ),
+    "softtwin.Estimate": _obj(
+        "softtwin.Estimate",
+        "One observation of the robot (SI)",
+        {
+            "t_s": _NUM,
+            "observer": {"type": "string"},
+            "valid": {"type": "boolean"},
+            "tip_m": {"oneOf": [_VEC3_M, {"type": "null"}]},
+            "upper_m": {"type": "array", "items": _VEC3_M},
+            "normals": {"type": "array", "items": _VEC3_M},
+            "height_m": {"type": "array", "items": _NUM_OR_NULL},
+            "lengths_m": {"type": "array", "items": _NUM_OR_NULL},
+            "epoch": {"type": "integer"},
+        },
+        ("t_s", "valid", "tip_m"),
+    ),
+    "softtwin.Truth": _obj(
+        "softtwin.Truth",
+        "The digital twin's true pose (SI), on the observer's time axis",
+        {
+            "t_s": _NUM,
+            "tip_m": _VEC3_M,
+            "upper_m": {"type": "array", "items": _VEC3_M},
+            "lengths_m": {"type": "array", "items": _NUM},
+        },
+        ("t_s", "tip_m"),
+    ),
+    "softtwin.Command": _obj(
+        "softtwin.Command",
+        "A client message acted on, or a command sent to the robot",
+        {
+            "source": {"enum": ["client", "server"]},
+            "session": {"type": ["string", "null"]},
+            "type": {"type": "string"},
+            "message": {"type": "object"},
+            "ok": {"type": "boolean"},
+            "reason": {"type": "string"},
+            "t_s": _NUM,
+        },
+        ("source", "type"),
+    ),
+    "softtwin.Event": _obj(
+        "softtwin.Event",
+        "An event of the session",
+        {"kind": {"type": "string"}, "message": {"type": "string"}, "data": {"type": "object"}, "t_s": _NUM},
+        ("kind", "message"),
+    ),
 }
 
 SCHEMAS: dict[str, dict] = {**FOXGLOVE_SCHEMAS, **SOFTTWIN_SCHEMAS}
@@ -142,6 +217,7 @@ TOPICS: dict[str, str] = {
 
 
 # --- helpers -----------------------------------------------------------------------------------
+
 
 def recording_path(directory: str | Path, prefix: str = "softtwin") -> Path:
     """A new file name in ``directory``: ``softtwin-YYYYmmdd-HHMMSS[-N].mcap``.
@@ -221,10 +297,16 @@ class Recorder:
     >>> rec.close()
     """
 
-    def __init__(self, path: str | Path, metadata: dict[str, str] | None = None,
-                 queue_size: int = 20000, flush_period_s: float = 2.0,
-                 batch_period_s: float = 0.05, max_bytes: int | None = None,
-                 min_free_bytes: int = 512 * 1024 * 1024) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        metadata: dict[str, str] | None = None,
+        queue_size: int = 20000,
+        flush_period_s: float = 2.0,
+        batch_period_s: float = 0.05,
+        max_bytes: int | None = None,
+        min_free_bytes: int = 512 * 1024 * 1024,
+    ) -> None:
         import os
         import subprocess
         import sys
@@ -246,12 +328,23 @@ class Recorder:
         self._closed = False
         self._failed = False
         src = str(Path(__file__).resolve().parents[1])
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-            [src] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else []))}
+        env = {
+            **os.environ,
+            "PYTHONPATH": os.pathsep.join([src] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])),
+        }
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "softtwin.recording", str(self.path),
-             json.dumps({str(k): str(v) for k, v in (metadata or {}).items()}), str(float(flush_period_s))],
-            stdin=subprocess.PIPE, env=env, start_new_session=True)  # Ctrl-C stops the server, not it
+            [
+                sys.executable,
+                "-m",
+                "softtwin.recording",
+                str(self.path),
+                json.dumps({str(k): str(v) for k, v in (metadata or {}).items()}),
+                str(float(flush_period_s)),
+            ],
+            stdin=subprocess.PIPE,
+            env=env,
+            start_new_session=True,
+        )  # Ctrl-C stops the server, not it
         self._wake = threading.Event()
         self._thread = threading.Thread(target=self._feed, name="mcap-feeder", daemon=True)
         self._thread.start()
@@ -406,9 +499,11 @@ def _writer_main(argv: list[str]) -> int:
             name = TOPICS[topic]
             if name not in schema_ids:
                 schema_ids[name] = writer.register_schema(
-                    name=name, encoding="jsonschema", data=json.dumps(SCHEMAS[name]).encode())
+                    name=name, encoding="jsonschema", data=json.dumps(SCHEMAS[name]).encode()
+                )
             cid = channels[topic] = writer.register_channel(
-                topic=topic, message_encoding="json", schema_id=schema_ids[name])
+                topic=topic, message_encoding="json", schema_id=schema_ids[name]
+            )
             seq[topic] = 0
         return cid
 
@@ -432,19 +527,19 @@ def _writer_main(argv: list[str]) -> int:
                     (n,) = struct.unpack_from("<I", buf)
                     if len(buf) < 4 + n:
                         break
-                    batch = pickle.loads(bytes(buf[4:4 + n]))
-                    del buf[:4 + n]
+                    batch = pickle.loads(bytes(buf[4 : 4 + n]))
+                    del buf[: 4 + n]
                     for topic, obj, t_ns in batch:
                         try:
-                            payload = json.dumps(_finite(obj), separators=(",", ":"),
-                                                 default=_json_default, allow_nan=False).encode()
+                            payload = json.dumps(
+                                _finite(obj), separators=(",", ":"), default=_json_default, allow_nan=False
+                            ).encode()
                         except (TypeError, ValueError) as exc:
                             log.error("recording: cannot encode a %s message: %s", topic, exc)
                             continue
                         cid = channel(topic)
                         seq[topic] += 1
-                        writer.add_message(cid, log_time=t_ns, publish_time=t_ns, data=payload,
-                                           sequence=seq[topic])
+                        writer.add_message(cid, log_time=t_ns, publish_time=t_ns, data=payload, sequence=seq[topic])
                         dirty = True
             if time.monotonic() >= next_flush:
                 if dirty:
@@ -483,9 +578,11 @@ def read_recording(path: str | Path, topics=None) -> Iterator[tuple[str, int, di
     with open(path, "rb") as f:
         try:
             reader = make_reader(f)
-            out = [(ch.topic, msg.log_time, msg.data)
-                   for _, ch, msg in reader.iter_messages(topics=topics)
-                   if ch.message_encoding == "json"]
+            out = [
+                (ch.topic, msg.log_time, msg.data)
+                for _, ch, msg in reader.iter_messages(topics=topics)
+                if ch.message_encoding == "json"
+            ]
         except Exception:  # no summary/footer: scan the file from the start
             f.seek(0)
             out = []

@@ -75,14 +75,24 @@ class ReplayResult:
         ok = np.all(np.isfinite(self.tip), axis=1)
         P = self.tip[ok] * 1e3
         out: dict = {
-            "observer": self.observer, "robot": self.robot.name, "rows": int(self.t.size),
-            "valid_rows": int(ok.sum()), "segments": self.segments, "input": self.source,
+            "observer": self.observer,
+            "robot": self.robot.name,
+            "rows": int(self.t.size),
+            "valid_rows": int(ok.sum()),
+            "segments": self.segments,
+            "input": self.source,
             "duration_s": float(self.t[-1] - self.t[0]) if self.t.size else 0.0,
         }
         if P.shape[0]:
-            out["tip_mm"] = {ax: {"mean": float(P[:, k].mean()), "std": float(P[:, k].std()),
-                                  "min": float(P[:, k].min()), "max": float(P[:, k].max())}
-                             for k, ax in enumerate("xyz")}
+            out["tip_mm"] = {
+                ax: {
+                    "mean": float(P[:, k].mean()),
+                    "std": float(P[:, k].std()),
+                    "min": float(P[:, k].min()),
+                    "max": float(P[:, k].max()),
+                }
+                for k, ax in enumerate("xyz")
+            }
             out["path_length_mm"] = float(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1)))
             out["first_tip_mm"] = P[0].tolist()
             out["last_tip_mm"] = P[-1].tolist()
@@ -154,8 +164,11 @@ def replay_file(path: str | Path, observer: str | None = None, robot: Robot | No
     from .robot import robot_from_dict
 
     path = Path(path)
-    msgs = list(read_recording(path, topics=["/robot", "/observer/input", "/sensors/tof",
-                                             "/sensors/imu", "/estimate", "/truth"]))
+    msgs = list(
+        read_recording(
+            path, topics=["/robot", "/observer/input", "/sensors/tof", "/sensors/imu", "/estimate", "/truth"]
+        )
+    )
     robots = [(t, m) for topic, t, m in msgs if topic == "/robot"]
     if robot is None and not robots:
         raise ValueError(f"{path}: no /robot message: not a softtwin recording (or give --robot)")
@@ -184,8 +197,11 @@ def replay_file(path: str | Path, observer: str | None = None, robot: Robot | No
             epoch_rows = [m.get("epoch", 0) for m in seg]
             est = [m.get("estimate", True) is not False for m in seg]
         else:
-            sens = [(topic, t_ns, m) for topic, t_ns, m in msgs
-                    if topic in ("/sensors/tof", "/sensors/imu") and start_ns <= t_ns < end_ns]
+            sens = [
+                (topic, t_ns, m)
+                for topic, t_ns, m in msgs
+                if topic in ("/sensors/tof", "/sensors/imu") and start_ns <= t_ns < end_ns
+            ]
             t_rows, tof_rows, roll_rows, pitch_rows, epoch_rows = _rows_from_sensors(sens, M)
             est = [True] * len(t_rows)
         if not t_rows:
@@ -239,8 +255,10 @@ def format_stats(st: dict, robot_length_m: float | None = None) -> str:
     """
     from .evaluation import format_table
 
-    lines = [f"observer {st['observer']} on {st['robot']}: {st['valid_rows']} of {st['rows']} rows "
-             f"valid over {st['duration_s']:.1f} s ({st['segments']} segment(s), input {st['input']})"]
+    lines = [
+        f"observer {st['observer']} on {st['robot']}: {st['valid_rows']} of {st['rows']} rows "
+        f"valid over {st['duration_s']:.1f} s ({st['segments']} segment(s), input {st['input']})"
+    ]
     if "tip_mm" in st:
         lines.append(f"{'tip [mm]':8s}{'MEAN':>9s}{'STD':>9s}{'MIN':>9s}{'MAX':>9s}")
         for ax, v in st["tip_mm"].items():
@@ -265,10 +283,13 @@ def register(subparsers) -> argparse.ArgumentParser:
     """
     from .observers import OBSERVERS
 
-    p = subparsers.add_parser("replay", help="re-run an observer on a recorded session (MCAP)",
-                              description="Re-run an observer on the sensor frames of a recording "
-                              "and print the tip trajectory statistics (and the error table against "
-                              "the twin's ground truth when recorded).")
+    p = subparsers.add_parser(
+        "replay",
+        help="re-run an observer on a recorded session (MCAP)",
+        description="Re-run an observer on the sensor frames of a recording "
+        "and print the tip trajectory statistics (and the error table against "
+        "the twin's ground truth when recorded).",
+    )
     p.add_argument("recording", help="the .mcap file of a softtwin serve session")
     p.add_argument("--observer", choices=list(OBSERVERS), help="observer (default: the one recorded)")
     p.add_argument("--robot", metavar="FILE", help="robot description instead of the recorded one")

@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 MM = 1e-3  # metres per millimetre
 
@@ -175,7 +176,7 @@ class Robot:
                 out[name] = dict(values)
         return out
 
-    def with_modules(self, modules: list[Module] | tuple[Module, ...]) -> "Robot":
+    def with_modules(self, modules: list[Module] | tuple[Module, ...]) -> Robot:
         """A copy with other modules (validated again).
 
         Parameters
@@ -225,7 +226,9 @@ def _module_from_dict(table: Any, source: str, index: int) -> Module:
         raise RobotError(f"{where}: must be a table, got {type(table).__name__}")
     unknown = sorted(set(table) - set(MODULE_REQUIRED) - set(MODULE_DEFAULTS))
     if unknown:
-        raise RobotError(f"{where}.{unknown[0]}: unknown key (known: {', '.join(MODULE_REQUIRED + tuple(MODULE_DEFAULTS))})")
+        raise RobotError(
+            f"{where}.{unknown[0]}: unknown key (known: {', '.join(MODULE_REQUIRED + tuple(MODULE_DEFAULTS))})"
+        )
     for key in MODULE_REQUIRED:
         if key not in table:
             raise RobotError(f"{where}.{key}: missing")
@@ -249,8 +252,13 @@ def _module_from_dict(table: Any, source: str, index: int) -> Module:
         raise RobotError(f"{where}.length_min_mm: must be > 0, got {lmin}")
     if lmax <= lmin:
         raise RobotError(f"{where}.length_max_mm: must be greater than length_min_mm ({lmin}), got {lmax}")
-    for key, v in (("radius_mm", radius), ("platform_height_mm", height), ("length_min_mm", lmin),
-                   ("length_max_mm", lmax), ("tof_offset_mm", offset)):
+    for key, v in (
+        ("radius_mm", radius),
+        ("platform_height_mm", height),
+        ("length_min_mm", lmin),
+        ("length_max_mm", lmax),
+        ("tof_offset_mm", offset),
+    ):
         _sane(v, f"{where}.{key}", SANE_MM[key])
     frame = table.get("imu_frame", "world")
     if frame not in IMU_FRAMES:
@@ -329,8 +337,10 @@ def firmware_mismatch(robot: Robot, info: Any) -> str | None:
     want, have = tuple(robot.actuator_counts), tuple(info.actuators)
     if want == have:
         return None
-    return (f"the robot description has {len(want)} modules with {','.join(map(str, want))} actuators, "
-            f"the firmware reports {info.modules} with {','.join(map(str, have))}")
+    return (
+        f"the robot description has {len(want)} modules with {','.join(map(str, want))} actuators, "
+        f"the firmware reports {info.modules} with {','.join(map(str, have))}"
+    )
 
 
 def check_within_envelope(robot: Robot, envelope: Robot, source: str) -> None:
@@ -347,17 +357,23 @@ def check_within_envelope(robot: Robot, envelope: Robot, source: str) -> None:
         Named in the error.
     """
     if robot.actuator_counts != envelope.actuator_counts:
-        raise RobotError(f"{source}: modules: the robot's hard limits (from {envelope.source}) are for "
-                         f"{envelope.n_modules} modules with {','.join(map(str, envelope.actuator_counts))} "
-                         f"actuators; the description has {robot.n_modules} with "
-                         f"{','.join(map(str, robot.actuator_counts))}")
+        raise RobotError(
+            f"{source}: modules: the robot's hard limits (from {envelope.source}) are for "
+            f"{envelope.n_modules} modules with {','.join(map(str, envelope.actuator_counts))} "
+            f"actuators; the description has {robot.n_modules} with "
+            f"{','.join(map(str, robot.actuator_counts))}"
+        )
     for i, (m, e) in enumerate(zip(robot.modules, envelope.modules)):
-        for key, v, lim, past in (("length_max_mm", m.length_max, e.length_max, m.length_max > e.length_max + 1e-9),
-                                  ("length_min_mm", m.length_min, e.length_min, m.length_min < e.length_min - 1e-9)):
+        for key, v, lim, past in (
+            ("length_max_mm", m.length_max, e.length_max, m.length_max > e.length_max + 1e-9),
+            ("length_min_mm", m.length_min, e.length_min, m.length_min < e.length_min - 1e-9),
+        ):
             if past:
-                raise RobotError(f"{source}: modules[{i}].{key}: {v / MM:g} mm is past this robot's hard "
-                                 f"limit of {lim / MM:g} mm (from {envelope.source}; change it there and "
-                                 "restart the server)")
+                raise RobotError(
+                    f"{source}: modules[{i}].{key}: {v / MM:g} mm is past this robot's hard "
+                    f"limit of {lim / MM:g} mm (from {envelope.source}; change it there and "
+                    "restart the server)"
+                )
 
 
 def load_robot(path: str | Path) -> Robot:

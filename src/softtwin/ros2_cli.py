@@ -21,8 +21,9 @@ __all__ = ["register", "run", "main"]
 
 log = logging.getLogger("softtwin.ros2")
 
-INSTALL_HINT = ("install the ROS 2 extra: pip install -e '.[ros2]' && python -m softtwin.ros2.msgbuild "
-                "(docs/guide-ros2.md)")
+INSTALL_HINT = (
+    "install the ROS 2 extra: pip install -e '.[ros2]' && python -m softtwin.ros2.msgbuild (docs/guide-ros2.md)"
+)
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -45,33 +46,73 @@ def register(subparsers) -> argparse.ArgumentParser:
         "(std_srvs/Trigger).",
     )
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--sim", action="store_true",
-                     help="run the digital twin here, behind a pseudo-terminal (the default)")
+    src.add_argument(
+        "--sim", action="store_true", help="run the digital twin here, behind a pseudo-terminal (the default)"
+    )
     src.add_argument("--serial", metavar="PORT", help="serial port of the robot (/dev/ttyACM0, a pyserial URL)")
-    src.add_argument("--server", metavar="URL",
-                     help="be a client of `softtwin serve` (the URL it prints, or ws://host:port/ws)")
+    src.add_argument(
+        "--server", metavar="URL", help="be a client of `softtwin serve` (the URL it prints, or ws://host:port/ws)"
+    )
     p.add_argument("--token", help="access token of --server (default: the URL's ?token=)")
-    p.add_argument("--robot", metavar="FILE",
-                   help="robot description TOML (default robots/peter.toml; with --server: the server's)")
-    p.add_argument("--namespace", metavar="NS",
-                   help="ROS namespace of this robot (default: its name, e.g. 'peter'); "
-                   "one namespace per robot on a network")
-    p.add_argument("--observer", default=DEFAULT_OBSERVER, choices=list(OBSERVERS),
-                   help=f"observer (default {DEFAULT_OBSERVER}; rigid = the paper's); not with --server")
-    p.add_argument("--rate-hz", type=float, default=30.0, metavar="HZ",
-                   help="rate of joint states, TF, tip pose and markers (default 30 Hz)")
+    p.add_argument(
+        "--robot",
+        metavar="FILE",
+        help="robot description TOML (default robots/peter.toml; with --server: the server's)",
+    )
+    p.add_argument(
+        "--namespace",
+        metavar="NS",
+        help="ROS namespace of this robot (default: its name, e.g. 'peter'); one namespace per robot on a network",
+    )
+    p.add_argument(
+        "--observer",
+        default=DEFAULT_OBSERVER,
+        choices=list(OBSERVERS),
+        help=f"observer (default {DEFAULT_OBSERVER}; rigid = the paper's); not with --server",
+    )
+    p.add_argument(
+        "--rate-hz",
+        type=float,
+        default=30.0,
+        metavar="HZ",
+        help="rate of joint states, TF, tip pose and markers (default 30 Hz)",
+    )
     p.add_argument("--baud", type=int, default=115200, help="baud rate of --serial (default 115200)")
-    p.add_argument("--tare-s", type=float, default=0.0, metavar="S",
-                   help="IMU tare: the robot rests straight for the first S seconds (default 0: off)")
-    p.add_argument("--tolerance-mm", type=float, default=3.0, metavar="MM",
-                   help="a move is reached within this distance (default 3 mm)")
-    p.add_argument("--move-timeout-s", type=float, default=30.0, metavar="S",
-                   help="a move that is not reached by then stops (default 30 s)")
+    p.add_argument(
+        "--tare-s",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="IMU tare: the robot rests straight for the first S seconds (default 0: off)",
+    )
+    p.add_argument(
+        "--tolerance-mm",
+        type=float,
+        default=3.0,
+        metavar="MM",
+        help="a move is reached within this distance (default 3 mm)",
+    )
+    p.add_argument(
+        "--move-timeout-s",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="a move that is not reached by then stops (default 30 s)",
+    )
     p.add_argument("--world-frame", metavar="FRAME", help="frame id of the robot base (default <ns>/world)")
-    p.add_argument("--parent-frame", metavar="FRAME",
-                   help="also publish /tf_static FRAME -> <ns>/world (e.g. 'map'; several robots in one scene)")
-    p.add_argument("--base-xyz-m", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
-                   help="where the robot base sits in --parent-frame [m] (default 0 0 0)")
+    p.add_argument(
+        "--parent-frame",
+        metavar="FRAME",
+        help="also publish /tf_static FRAME -> <ns>/world (e.g. 'map'; several robots in one scene)",
+    )
+    p.add_argument(
+        "--base-xyz-m",
+        type=float,
+        nargs=3,
+        default=(0.0, 0.0, 0.0),
+        metavar=("X", "Y", "Z"),
+        help="where the robot base sits in --parent-frame [m] (default 0 0 0)",
+    )
     p.add_argument("--sim-seed", type=int, default=0, help="seed of the twin's sensors (default 0)")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     p.set_defaults(func=run)
@@ -90,8 +131,16 @@ def _make_source(args):
     if args.token:
         raise ValueError("--token goes with --server")
     robot = load_robot(args.robot or default_robot_path())
-    return LocalSource(robot, args.serial, baud=args.baud, observer=args.observer, tare_s=args.tare_s,
-                       tolerance_m=tol, move_timeout_s=args.move_timeout_s, sim_seed=args.sim_seed)
+    return LocalSource(
+        robot,
+        args.serial,
+        baud=args.baud,
+        observer=args.observer,
+        tare_s=args.tare_s,
+        tolerance_m=tol,
+        move_timeout_s=args.move_timeout_s,
+        sim_seed=args.sim_seed,
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -102,8 +151,11 @@ def run(args: argparse.Namespace) -> int:
     args : argparse.Namespace
         Parsed by the parser of :func:`register`.
     """
-    logging.basicConfig(level=getattr(logging, args.log_level),
-                        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", stream=sys.stderr)
+    logging.basicConfig(
+        level=getattr(logging, args.log_level),
+        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
     try:
         import rclpy
         from rclpy.executors import ExternalShutdownException
@@ -113,8 +165,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         import tf2_msgs.msg  # noqa: F401  (built by softtwin.ros2.msgbuild)
     except ImportError:
-        print(f"softtwin ros2: tf2_msgs is not installed: run python -m softtwin.ros2.msgbuild ({INSTALL_HINT})",
-              file=sys.stderr)
+        print(
+            f"softtwin ros2: tf2_msgs is not installed: run python -m softtwin.ros2.msgbuild ({INSTALL_HINT})",
+            file=sys.stderr,
+        )
         return 2
     from .ros2.convert import sanitize_namespace
     from .ros2.node import BridgeNode, spin
@@ -125,10 +179,19 @@ def run(args: argparse.Namespace) -> int:
     rclpy.init()
     try:
         ns = sanitize_namespace(args.namespace or source.robot.name)
-        node = BridgeNode(source, ns, rate_hz=args.rate_hz, world_frame=args.world_frame,
-                          parent_frame=args.parent_frame, base_xyz_m=args.base_xyz_m)
-        print(f"softtwin ros2: publishing {source.robot.name} on /{ns} "
-              f"(ROS_DOMAIN_ID={__import__('os').environ.get('ROS_DOMAIN_ID', '0')})", flush=True)
+        node = BridgeNode(
+            source,
+            ns,
+            rate_hz=args.rate_hz,
+            world_frame=args.world_frame,
+            parent_frame=args.parent_frame,
+            base_xyz_m=args.base_xyz_m,
+        )
+        print(
+            f"softtwin ros2: publishing {source.robot.name} on /{ns} "
+            f"(ROS_DOMAIN_ID={__import__('os').environ.get('ROS_DOMAIN_ID', '0')})",
+            flush=True,
+        )
         spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -138,8 +201,9 @@ def run(args: argparse.Namespace) -> int:
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
-    print("softtwin ros2: stopped" + (" (the server keeps the robot)" if args.server else ", valves closed"),
-          flush=True)
+    print(
+        "softtwin ros2: stopped" + (" (the server keeps the robot)" if args.server else ", valves closed"), flush=True
+    )
     return 0
 
 

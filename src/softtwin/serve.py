@@ -53,50 +53,99 @@ def register(subparsers) -> argparse.ArgumentParser:
         "enforces the safety limits, streams to headsets over WebSocket (/ws), records to MCAP.",
     )
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--sim", action="store_true",
-                     help="run the digital twin behind a pseudo-terminal (the default without --serial)")
+    src.add_argument(
+        "--sim",
+        action="store_true",
+        help="run the digital twin behind a pseudo-terminal (the default without --serial)",
+    )
     src.add_argument("--serial", metavar="PORT", help="serial port of the robot (/dev/ttyACM0, a pyserial URL)")
     p.add_argument("--baud", type=int, default=115200, help="baud rate (default 115200)")
     p.add_argument("--legacy", action="store_true", help="the original PETER firmware (no checksums, no ACKs)")
     p.add_argument("--robot", metavar="FILE", help="robot description TOML (default robots/peter.toml)")
-    p.add_argument("--limits", metavar="FILE",
-                   help="robot description TOML whose modules' length_min_mm..length_max_mm are the hard "
-                   "limits no client edit can widen (default: the --robot description)")
-    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; "
-                   "0.0.0.0 for the LAN: then use TLS for WebXR)")
+    p.add_argument(
+        "--limits",
+        metavar="FILE",
+        help="robot description TOML whose modules' length_min_mm..length_max_mm are the hard "
+        "limits no client edit can widen (default: the --robot description)",
+    )
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to listen on (default 127.0.0.1; 0.0.0.0 for the LAN: then use TLS for WebXR)",
+    )
     p.add_argument("--port", type=int, default=8080, help="TCP port (default 8080; 0 = any free port)")
     p.add_argument("--token", help="access token (default: a new random one, printed in the URL)")
     p.add_argument("--tls-cert", metavar="FILE", help="TLS certificate (PEM): serve HTTPS/WSS")
     p.add_argument("--tls-key", metavar="FILE", help="TLS private key (PEM)")
-    p.add_argument("--tls-self-signed", action="store_true",
-                   help="make (once, cached) a self-signed certificate for localhost and this machine's addresses")
-    p.add_argument("--observer", default=DEFAULT_OBSERVER, choices=list(OBSERVERS),
-                   help=f"observer (default {DEFAULT_OBSERVER}; rigid = the paper's)")
-    p.add_argument("--tare-s", type=float, default=None, metavar="S",
-                   help="IMU calibration pose: the robot rests vented and straight for the first S "
-                   "seconds of telemetry (the IMUs' mounting offsets are removed; moves wait for it). "
-                   "Default 1.5 with the twin (it starts so), 0 (off) with --serial")
+    p.add_argument(
+        "--tls-self-signed",
+        action="store_true",
+        help="make (once, cached) a self-signed certificate for localhost and this machine's addresses",
+    )
+    p.add_argument(
+        "--observer",
+        default=DEFAULT_OBSERVER,
+        choices=list(OBSERVERS),
+        help=f"observer (default {DEFAULT_OBSERVER}; rigid = the paper's)",
+    )
+    p.add_argument(
+        "--tare-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="IMU calibration pose: the robot rests vented and straight for the first S "
+        "seconds of telemetry (the IMUs' mounting offsets are removed; moves wait for it). "
+        "Default 1.5 with the twin (it starts so), 0 (off) with --serial",
+    )
     rec = p.add_mutually_exclusive_group()
-    rec.add_argument("--record", metavar="DIR", default="recordings",
-                     help="folder of the session recordings (MCAP; default ./recordings)")
+    rec.add_argument(
+        "--record",
+        metavar="DIR",
+        default="recordings",
+        help="folder of the session recordings (MCAP; default ./recordings)",
+    )
     rec.add_argument("--no-record", action="store_true", help="do not record the session")
-    p.add_argument("--record-max-mb", type=float, default=4096.0, metavar="MB",
-                   help="a recording stops (log line, state flag) at this size (default 4096 MB), or "
-                   "when its disk has less than 512 MB free")
-    p.add_argument("--state-rate", type=float, default=30.0, metavar="HZ",
-                   help="state messages per second, 20..100 (default 30)")
-    p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
-                   help="also accept WebSockets from this browser origin (e.g. a vite dev server "
-                   "http://localhost:5173); repeatable")
-    p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
-                   help="also accept requests whose Host header names this host (a DNS name of this "
-                   "machine; its addresses, localhost and its hostname are accepted anyway); repeatable")
-    p.add_argument("--foxglove", type=int, metavar="PORT",
-                   help="also serve a live Foxglove view (Foxglove WebSocket protocol) on this port "
-                   "(needs foxglove-sdk; layout: docs/foxglove-layout.json)")
+    p.add_argument(
+        "--record-max-mb",
+        type=float,
+        default=4096.0,
+        metavar="MB",
+        help="a recording stops (log line, state flag) at this size (default 4096 MB), or "
+        "when its disk has less than 512 MB free",
+    )
+    p.add_argument(
+        "--state-rate", type=float, default=30.0, metavar="HZ", help="state messages per second, 20..100 (default 30)"
+    )
+    p.add_argument(
+        "--allow-origin",
+        action="append",
+        default=[],
+        metavar="ORIGIN",
+        help="also accept WebSockets from this browser origin (e.g. a vite dev server "
+        "http://localhost:5173); repeatable",
+    )
+    p.add_argument(
+        "--allow-host",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="also accept requests whose Host header names this host (a DNS name of this "
+        "machine; its addresses, localhost and its hostname are accepted anyway); repeatable",
+    )
+    p.add_argument(
+        "--foxglove",
+        type=int,
+        metavar="PORT",
+        help="also serve a live Foxglove view (Foxglove WebSocket protocol) on this port "
+        "(needs foxglove-sdk; layout: docs/foxglove-layout.json)",
+    )
     p.add_argument("--sim-seed", type=int, default=0, help="seed of the twin's sensors (default 0)")
-    p.add_argument("--sim-baud", type=int, default=None,
-                   help="line speed of the twin's emulated UART (default: enough for the robot)")
+    p.add_argument(
+        "--sim-baud",
+        type=int,
+        default=None,
+        help="line speed of the twin's emulated UART (default: enough for the robot)",
+    )
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     p.set_defaults(func=run)
     return p
@@ -170,9 +219,14 @@ def _start_foxglove(args, service):
 
     def publish(svc, est) -> None:
         tgt = svc.target
-        live.publish(est, svc.robot, tof_m=list(svc.sensors.tof_m),
-                     target=(tgt.platform, tgt.position) if tgt is not None else None,
-                     mode=svc.mode_api, valves=svc.valves)
+        live.publish(
+            est,
+            svc.robot,
+            tof_m=list(svc.sensors.tof_m),
+            target=(tgt.platform, tgt.position) if tgt is not None else None,
+            mode=svc.mode_api,
+            valves=svc.valves,
+        )
 
     service.estimate_listeners.append(publish)
     log.info("live Foxglove view on ws://%s:%d", args.host, port)
@@ -208,9 +262,15 @@ async def serve_async(args, ready=None, config_overrides: dict | None = None) ->
     from .move import TARE_S as SIM_TARE_S
 
     tare_s = args.tare_s if args.tare_s is not None else (SIM_TARE_S if args.serial is None else 0.0)
-    config = ServerConfig(token=token, state_rate_hz=args.state_rate, observer=args.observer, tare_s=tare_s,
-                          allowed_origins=tuple(args.allow_origin), allowed_hosts=tuple(args.allow_host),
-                          **(config_overrides or {}))
+    config = ServerConfig(
+        token=token,
+        state_rate_hz=args.state_rate,
+        observer=args.observer,
+        tare_s=tare_s,
+        allowed_origins=tuple(args.allow_origin),
+        allowed_hosts=tuple(args.allow_host),
+        **(config_overrides or {}),
+    )
     ssl_ctx = _ssl_context(args)
     twin = None
     link_kw: dict[str, Any]
@@ -228,22 +288,31 @@ async def serve_async(args, ready=None, config_overrides: dict | None = None) ->
         from .recording import Recorder, recording_path
 
         path = recording_path(args.record)
-        recorder = Recorder(path, metadata={"robot": robot.name, "source": "sim" if twin else port_url,
-                                            "observer": args.observer},
-                            max_bytes=int(args.record_max_mb * 1e6))
+        recorder = Recorder(
+            path,
+            metadata={"robot": robot.name, "source": "sim" if twin else port_url, "observer": args.observer},
+            max_bytes=int(args.record_max_mb * 1e6),
+        )
         log.info("recording to %s", path)
-    service = RobotService(robot, None, config, recorder=recorder,
-                           truth=twin.truth if twin is not None else None, envelope=envelope)
+    service = RobotService(
+        robot, None, config, recorder=recorder, truth=twin.truth if twin is not None else None, envelope=envelope
+    )
     link: LegacyLink | SerialLink
     if args.legacy:
         from .legacy import LegacyLink
 
-        link = LegacyLink(port_url, args.baud, modules=robot.n_modules,
-                          actuators_per_module=robot.modules[0].actuators,
-                          on_telemetry=service.on_telemetry, on_state=service.on_link_state)
+        link = LegacyLink(
+            port_url,
+            args.baud,
+            modules=robot.n_modules,
+            actuators_per_module=robot.modules[0].actuators,
+            on_telemetry=service.on_telemetry,
+            on_state=service.on_link_state,
+        )
     else:
-        link = SerialLink(port_url, args.baud, on_telemetry=service.on_telemetry,
-                          on_state=service.on_link_state, **link_kw)
+        link = SerialLink(
+            port_url, args.baud, on_telemetry=service.on_telemetry, on_state=service.on_link_state, **link_kw
+        )
     service.attach_link(link)
     app = WebApp(service, args.host, args.port, ssl_context=ssl_ctx)
     stop = asyncio.Event()
@@ -270,8 +339,7 @@ async def serve_async(args, ready=None, config_overrides: dict | None = None) ->
         for ip in local_addresses():
             if not ip.startswith("127.") and ip != "::1":
                 host = f"[{ip}]" if ":" in ip else ip
-                print(f"softtwin serve: on the LAN: {app.scheme}://{host}:{app.port}/?token={token}",
-                      flush=True)
+                print(f"softtwin serve: on the LAN: {app.scheme}://{host}:{app.port}/?token={token}", flush=True)
     handle = ServerHandle(service, app, twin, recorder, url, token, stop)
     handle.live = live
     if ready is not None:

@@ -37,11 +37,13 @@ def run_sim(args, stop: threading.Event | None = None, ready=None) -> int:
 
     robot = load_robot(args.robot)
     stop = stop if stop is not None else threading.Event()
-    twin = PtyTwin(robot, args.seed, link_path=args.link, reset_on_open=args.reset_on_open,
-                   reset_delay_s=args.reset_delay_s)
+    twin = PtyTwin(
+        robot, args.seed, link_path=args.link, reset_on_open=args.reset_on_open, reset_delay_s=args.reset_delay_s
+    )
     in_main = threading.current_thread() is threading.main_thread()
     old = {}
     if in_main:
+
         def on_stop(signum, frame):
             stop.set()
 
@@ -54,19 +56,26 @@ def run_sim(args, stop: threading.Event | None = None, ready=None) -> int:
             timer.daemon = True
             timer.start()
 
-        for sig, fn in ((signal.SIGINT, on_stop), (signal.SIGTERM, on_stop),
-                        (signal.SIGUSR1, on_reset), (signal.SIGUSR2, on_unplug)):
+        for sig, fn in (
+            (signal.SIGINT, on_stop),
+            (signal.SIGTERM, on_stop),
+            (signal.SIGUSR1, on_reset),
+            (signal.SIGUSR2, on_unplug),
+        ):
             old[sig] = signal.signal(sig, fn)
     try:
         twin.start()
         print(twin.path, flush=True)
         counts = ",".join(str(n) for n in robot.actuator_counts)
-        print(f"softtwin sim: {robot.name} ({robot.n_modules} modules, actuators {counts}), "
-              f"seed {args.seed}, on {twin.path}"
-              + (f" (link {args.link})" if args.link else "")
-              + (", reset on open" if args.reset_on_open else "")
-              + "; SIGINT/SIGTERM to stop, SIGUSR1 resets the board, SIGUSR2 unplugs it",
-              file=sys.stderr, flush=True)
+        print(
+            f"softtwin sim: {robot.name} ({robot.n_modules} modules, actuators {counts}), "
+            f"seed {args.seed}, on {twin.path}"
+            + (f" (link {args.link})" if args.link else "")
+            + (", reset on open" if args.reset_on_open else "")
+            + "; SIGINT/SIGTERM to stop, SIGUSR1 resets the board, SIGUSR2 unplugs it",
+            file=sys.stderr,
+            flush=True,
+        )
         if ready is not None:
             ready(twin)
         while not stop.wait(0.2):
@@ -92,17 +101,20 @@ def register(subparsers) -> argparse.ArgumentParser:
         help="run the digital twin behind a pseudo-terminal (a serial port like the robot's)",
         description="Simulate the robot and its firmware in real time behind a pseudo-terminal "
         "and print its device path; connect to it as to the robot. SIGINT/SIGTERM stop it "
-        "(valves closed), SIGUSR1 resets the board, SIGUSR2 unplugs it for --unplug-s.")
-    ap.add_argument("--robot", default=str(default_robot_path()),
-                    help="robot description (TOML; default robots/peter.toml)")
+        "(valves closed), SIGUSR1 resets the board, SIGUSR2 unplugs it for --unplug-s.",
+    )
+    ap.add_argument(
+        "--robot", default=str(default_robot_path()), help="robot description (TOML; default robots/peter.toml)"
+    )
     ap.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
     ap.add_argument("--link", metavar="PATH", help="also create a symlink PATH to the device")
-    ap.add_argument("--reset-on-open", action="store_true",
-                    help="reset the board when a host opens the port (as an Arduino does)")
-    ap.add_argument("--reset-delay-s", type=float, default=0.25,
-                    help="time the board stays in reset before BOOT [s] (default 0.25)")
-    ap.add_argument("--unplug-s", type=float, default=1.0,
-                    help="how long SIGUSR2 unplugs the board [s] (default 1)")
+    ap.add_argument(
+        "--reset-on-open", action="store_true", help="reset the board when a host opens the port (as an Arduino does)"
+    )
+    ap.add_argument(
+        "--reset-delay-s", type=float, default=0.25, help="time the board stays in reset before BOOT [s] (default 0.25)"
+    )
+    ap.add_argument("--unplug-s", type=float, default=1.0, help="how long SIGUSR2 unplugs the board [s] (default 1)")
     ap.set_defaults(func=run_sim)
     return ap
 

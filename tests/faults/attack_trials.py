@@ -12,8 +12,7 @@ import socket
 import time
 from dataclasses import dataclass, field
 
-from faults_helpers import (FAR_TARGETS, ServerThread, WsClient, actuation_after, ensure_idle,
-                            reachable_tip_mm, wait_for)
+from faults_helpers import FAR_TARGETS, ServerThread, WsClient, actuation_after, ensure_idle, reachable_tip_mm, wait_for
 
 #: One telemetry period at 50 Hz [s]: the allowance after a disconnect's instant.
 TELEMETRY_PERIOD_S = 0.02
@@ -44,8 +43,9 @@ def _leave(op: WsClient, how: str) -> float:
     return t
 
 
-def orphan_move_trials(srv: ServerThread, n: int, seed: int = 0, hows=("close", "release", "handshake"),
-                       watch_s: float = 1.2) -> OrphanFigures:
+def orphan_move_trials(
+    srv: ServerThread, n: int, seed: int = 0, hows=("close", "release", "handshake"), watch_s: float = 1.2
+) -> OrphanFigures:
     """Move, then leave at a random time 0-50 ms later; every other trial a second operator
     takes the free lease at once and heartbeats naming no move (as the web client does).
     Counts the pulses that reached the robot later than one telemetry period after the leave,
@@ -105,8 +105,14 @@ class ResetFigures:
     outcomes: list = field(default_factory=list)  # (trial, kind, message)
 
 
-def estop_reset_trials(srv: ServerThread, n: int, seed: int = 0, reset_max_s: float = 1.0,
-                       estop_s: tuple = (0.1, 2.0), first_mm: tuple = (47.0, 58.0)) -> ResetFigures:
+def estop_reset_trials(
+    srv: ServerThread,
+    n: int,
+    seed: int = 0,
+    reset_max_s: float = 1.0,
+    estop_s: tuple = (0.1, 2.0),
+    first_mm: tuple = (47.0, 58.0),
+) -> ResetFigures:
     """E-stop ``estop_s`` (uniform) after the start of a move to random lengths ``first_mm``,
     reset 0-``reset_max_s`` later, then move to a reachable target: did it get there?"""
     rng = random.Random(seed)
@@ -130,8 +136,13 @@ def estop_reset_trials(srv: ServerThread, n: int, seed: int = 0, reset_max_s: fl
             second = [rng.uniform(47.0, 58.0) for _ in range(svc.robot.n_actuators)]
             op.state(lambda s: s["valid"], timeout=8)
             op.send({"type": "move", "position_mm": reachable_tip_mm(svc.robot, second)})
-            end = op.recv_until(lambda m: (m["type"] == "event" and m["kind"] not in
-                                           ("move_started", "estop", "reset", "geometry")) or m["type"] == "error", 30)
+            end = op.recv_until(
+                lambda m: (
+                    (m["type"] == "event" and m["kind"] not in ("move_started", "estop", "reset", "geometry"))
+                    or m["type"] == "error"
+                ),
+                30,
+            )
             fig.trials += 1
             kind = end.get("kind") or end.get("code")
             fig.outcomes.append((k, kind, end["message"]))

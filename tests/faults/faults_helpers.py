@@ -18,8 +18,21 @@ if str(_SERVER_TESTS) not in sys.path:
 
 from server_helpers import ServerThread, WsClient, reachable_tip_mm  # noqa: E402
 
-__all__ = ["ServerThread", "WsClient", "reachable_tip_mm", "FAR", "NEAR", "lines_after", "wait_lines",
-           "start_move", "start_actuating_move", "wait_for", "figure", "ensure_idle", "actuation_after"]
+__all__ = [
+    "ServerThread",
+    "WsClient",
+    "reachable_tip_mm",
+    "FAR",
+    "NEAR",
+    "lines_after",
+    "wait_lines",
+    "start_move",
+    "start_actuating_move",
+    "wait_for",
+    "figure",
+    "ensure_idle",
+    "actuation_after",
+]
 
 FAR = [55, 50, 52, 50, 56, 51]  # actuator lengths [mm] of a target a few seconds away
 FAR_TARGETS = [FAR, [50, 55, 50, 56, 50, 52], [52, 51, 56, 50, 51, 55], [57, 53, 50, 52, 57, 50]]
@@ -114,8 +127,14 @@ def ensure_idle(srv: ServerThread, op: WsClient | None = None) -> None:
                 wait_for(lambda: svc.mode_api != "estop", 3)
         finally:
             c.close()
-    wait_for(lambda: svc.link_api_state == "ready" and svc.move is None
-             and srv.twin.valve_states() == "-" * svc.robot.n_actuators, 5)
+    wait_for(
+        lambda: (
+            svc.link_api_state == "ready"
+            and svc.move is None
+            and srv.twin.valve_states() == "-" * svc.robot.n_actuators
+        ),
+        5,
+    )
 
 
 # ------------------------------------------------------------------------------ fixtures

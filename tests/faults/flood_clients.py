@@ -17,10 +17,11 @@ from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
 
-async def _client(url: str, token: str, role: str, name: str, out: dict, stop: asyncio.Event,
-                  ready: asyncio.Event | None = None) -> None:
+async def _client(
+    url: str, token: str, role: str, name: str, out: dict, stop: asyncio.Event, ready: asyncio.Event | None = None
+) -> None:
     rec = out.setdefault(name, {"closed": None, "messages": 0, "estop_events": 0})
-    async with connect(url, max_size=2 ** 22, compression=None) as ws:
+    async with connect(url, max_size=2**22, compression=None) as ws:
         await ws.send(json.dumps({"type": "hello", "token": token, "role": role, "client": name}))
         if ready is not None:
             ready.set()
@@ -28,7 +29,7 @@ async def _client(url: str, token: str, role: str, name: str, out: dict, stop: a
             while not stop.is_set():
                 try:
                     text = await asyncio.wait_for(ws.recv(), 0.2)
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     if role == "operator":
                         await ws.send('{"type":"heartbeat"}')
                     continue

@@ -9,11 +9,9 @@ import time
 from pathlib import Path
 
 import pytest
-from websockets.sync.client import connect
-
 from attack_trials import estop_reset_trials, orphan_move_trials
-from faults_helpers import (WsClient, fault_clients, fault_server, figure,  # noqa: F401
-                            start_actuating_move, wait_for)
+from faults_helpers import WsClient, fault_clients, fault_server, figure, start_actuating_move, wait_for  # noqa: F401
+from websockets.sync.client import connect
 
 
 # ------------------------------------------------------------------ A1. a move outlives its operator
@@ -22,9 +20,12 @@ def test_a01_no_move_starts_or_runs_after_its_operator_left(fault_server):
     here (``benchmarks/bench_attacks.py`` runs 200): no pulse reaches the robot later than one
     telemetry period after the operator left, and no move runs without its operator."""
     fig = orphan_move_trials(fault_server, 12, seed=1)
-    figure("A1 orphaned moves", f"{fig.trials} trials, {fig.started} with a pulse after the leave: "
-           f"{fig.openings_after} pulses after leave + 20 ms, {fig.ownerless} moves without an owner, "
-           f"latest pulse {fig.worst_last_pulse_ms:.1f} ms after the leave")
+    figure(
+        "A1 orphaned moves",
+        f"{fig.trials} trials, {fig.started} with a pulse after the leave: "
+        f"{fig.openings_after} pulses after leave + 20 ms, {fig.ownerless} moves without an owner, "
+        f"latest pulse {fig.worst_last_pulse_ms:.1f} ms after the leave",
+    )
     assert fig.openings_after == 0 and fig.ownerless == 0, fig.failures
 
 
@@ -67,12 +68,15 @@ def _refusal(op, msg) -> dict:
     return op.recv_until(lambda m: m["type"] in ("error", "event") and m.get("kind") != "move_started", 3)
 
 
-@pytest.mark.parametrize("edit, says", [
-    ({"length_max_mm": 89.0}, "modules[0].length_max_mm: 89 mm is past this robot's hard limit of 60 mm"),
-    ({"length_min_mm": 30.0}, "modules[0].length_min_mm: 30 mm is past this robot's hard limit of 46 mm"),
-    ({"length_max_mm": 1e299}, "modules[0].length_max_mm: 1e+299 mm is outside the sane range"),
-    ({"radius_mm": 1e-300}, "modules[0].radius_mm: 1e-300 mm is outside the sane range"),
-])
+@pytest.mark.parametrize(
+    "edit, says",
+    [
+        ({"length_max_mm": 89.0}, "modules[0].length_max_mm: 89 mm is past this robot's hard limit of 60 mm"),
+        ({"length_min_mm": 30.0}, "modules[0].length_min_mm: 30 mm is past this robot's hard limit of 46 mm"),
+        ({"length_max_mm": 1e299}, "modules[0].length_max_mm: 1e+299 mm is outside the sane range"),
+        ({"radius_mm": 1e-300}, "modules[0].radius_mm: 1e-300 mm is outside the sane range"),
+    ],
+)
 def test_a02_a_geometry_edit_cannot_widen_the_hard_limits(fault_server, fault_clients, edit, says):
     srv = fault_server
     op = fault_clients("operator")
@@ -141,16 +145,23 @@ def test_a04_an_estop_flood_drops_no_client_and_never_stalls_the_loop(fault_serv
     srv = fault_server
     svc = srv.service
     svc.watchdog.longest_s = 0.0
-    proc = subprocess.run([sys.executable, str(Path(__file__).with_name("flood_clients.py")), srv.ws_url,
-                           srv.token, "20", "1600", "3"], capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, str(Path(__file__).with_name("flood_clients.py")), srv.ws_url, srv.token, "20", "1600", "3"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = json.loads(proc.stdout)
     flood = out.pop("flooder")
     closed = {k: v["closed"] for k, v in out.items() if v["closed"]}
     echoes = max(v["estop_events"] for v in out.values())
-    figure("A4 e-stop flood", f"{flood['sent']} e-stops in {flood['seconds']:.1f} s from one viewer, 21 other "
-           f"clients: {len(closed)} dropped, at most {echoes} estop events each, longest event-loop gap "
-           f"{svc.watchdog.longest_s * 1e3:.0f} ms, loop watchdog stalls {svc.watchdog.stalls}")
+    figure(
+        "A4 e-stop flood",
+        f"{flood['sent']} e-stops in {flood['seconds']:.1f} s from one viewer, 21 other "
+        f"clients: {len(closed)} dropped, at most {echoes} estop events each, longest event-loop gap "
+        f"{svc.watchdog.longest_s * 1e3:.0f} ms, loop watchdog stalls {svc.watchdog.stalls}",
+    )
     assert flood["sent"] >= 4000
     assert closed == {}
     assert svc.watchdog.longest_s < 0.1 and svc.watchdog.stalls == 0
@@ -161,6 +172,7 @@ def test_a04_an_estop_flood_drops_no_client_and_never_stalls_the_loop(fault_serv
 # ------------------------------------------------------------------ A5. refusals fill the disk
 def test_a05_refused_messages_are_recorded_bounded(tmp_path):
     from faults_helpers import ServerThread
+
     from softtwin.recording import read_recording
 
     srv = ServerThread(["--record", str(tmp_path)]).start()
@@ -182,8 +194,11 @@ def test_a05_refused_messages_are_recorded_bounded(tmp_path):
     (path,) = tmp_path.glob("*.mcap")
     commands = [m for topic, _, m in read_recording(path, ["/commands"]) if m.get("type") == "set_geometry"]
     size = sum(len(json.dumps(m)) for m in commands)
-    figure("A5 refusals recorded", f"{n} refused 60 KB edits in 3 s: {len(commands)} recorded, {size} bytes, "
-           f"file {path.stat().st_size / 1e3:.0f} kB")
+    figure(
+        "A5 refusals recorded",
+        f"{n} refused 60 KB edits in 3 s: {len(commands)} recorded, {size} bytes, "
+        f"file {path.stat().st_size / 1e3:.0f} kB",
+    )
     assert n >= 150
     assert len(commands) <= 30 and size < 20_000
     assert all("refused" in m and "robot" not in m.get("message", {}) for m in commands)
@@ -214,12 +229,19 @@ def test_a05_a_recording_stops_at_its_cap_and_says_so(tmp_path):
 def test_a06_a_huge_number_gets_a_refusal_not_a_traceback(fault_server, fault_clients, caplog):
     op = fault_clients("operator")
     huge = int("9" * 400)
-    for msg in ({"type": "move", "position_mm": [huge, 0, 100]}, {"type": "set_target", "position_mm": [0, huge, 0]},
-                {"type": "move", "position_mm": [0, 0, 100], "id": huge}, {"type": "heartbeat", "t_ms": huge}):
+    for msg in (
+        {"type": "move", "position_mm": [huge, 0, 100]},
+        {"type": "set_target", "position_mm": [0, huge, 0]},
+        {"type": "move", "position_mm": [0, 0, 100], "id": huge},
+        {"type": "heartbeat", "t_ms": huge},
+    ):
         op.send(json.dumps(msg))
         reply = op.recv_until(lambda m: m["type"] == "error", 3)
-        assert reply["code"] in ("invalid_target", "bad_message") and "400 digits" in reply["message"] \
-            or "2^53" in reply["message"], reply
+        assert (
+            reply["code"] in ("invalid_target", "bad_message")
+            and "400 digits" in reply["message"]
+            or "2^53" in reply["message"]
+        ), reply
     assert not [r for r in caplog.records if r.exc_info or "Traceback" in r.getMessage()]
 
 
@@ -230,18 +252,32 @@ def _http(srv, head: str) -> int:
         return int(s.recv(4096).split(b" ", 2)[1])
 
 
-@pytest.mark.parametrize("request_, status", [
-    ("GET /{long} HTTP/1.1\r\nHost: {host}\r\n", 400),
-    ("GET /ws HTTP/1.1\r\nHost: {host}\r\nOrigin: http://127.0.0.1:99999\r\nUpgrade: websocket\r\n"
-     "Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n", 400),
-    ("GET /ws HTTP/1.1\r\nHost: {host}\r\nOrigin: http://{host}\r\nOrigin: http://{host}\r\nUpgrade: websocket\r\n"
-     "Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n", 400),
-    ("GET / HTTP/1.1\r\nHost: evil.example:{port}\r\n", 421),
-    ("GET /ws HTTP/1.1\r\nHost: evil.example:{port}\r\nOrigin: http://evil.example:{port}\r\nUpgrade: websocket\r\n"
-     "Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n", 421),
-    ("GET / HTTP/1.1\r\nHost: {host}\r\n", 200),
-    ("GET / HTTP/1.1\r\nHost: localhost:{port}\r\n", 200),
-])
+@pytest.mark.parametrize(
+    "request_, status",
+    [
+        ("GET /{long} HTTP/1.1\r\nHost: {host}\r\n", 400),
+        (
+            "GET /ws HTTP/1.1\r\nHost: {host}\r\nOrigin: http://127.0.0.1:99999\r\nUpgrade: websocket\r\n"
+            "Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n",
+            400,
+        ),
+        (
+            "GET /ws HTTP/1.1\r\nHost: {host}\r\nOrigin: http://{host}\r\nOrigin: http://{host}\r\nUpgrade: "
+            "websocket\r\n"
+            "Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n",
+            400,
+        ),
+        ("GET / HTTP/1.1\r\nHost: evil.example:{port}\r\n", 421),
+        (
+            "GET /ws HTTP/1.1\r\nHost: evil.example:{port}\r\nOrigin: http://evil.example:{port}\r\nUpgrade: "
+            "websocket\r\n"
+            "Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n",
+            421,
+        ),
+        ("GET / HTTP/1.1\r\nHost: {host}\r\n", 200),
+        ("GET / HTTP/1.1\r\nHost: localhost:{port}\r\n", 200),
+    ],
+)
 def test_a06_a08_bad_requests_get_a_4xx_and_foreign_hosts_421(fault_server, caplog, request_, status):
     port = int(fault_server.ws_url.rsplit(":", 1)[1].split("/")[0])
     head = request_.format(long="a" * 300, host=f"127.0.0.1:{port}", port=port)
@@ -275,8 +311,10 @@ def test_a08_repeated_wrong_tokens_are_slowed_and_the_right_one_still_works(faul
             ws.send(json.dumps({"type": "hello", "token": "guess", "role": "viewer"}))
             assert json.loads(ws.recv(timeout=10))["code"] == "unauthorized"
         times.append(time.monotonic() - t)
-    figure("A8 token guessing", f"10 wrong tokens: the first 5 took {sum(times[:5]):.2f} s, the next 5 "
-           f"{sum(times[5:]):.2f} s")
+    figure(
+        "A8 token guessing",
+        f"10 wrong tokens: the first 5 took {sum(times[:5]):.2f} s, the next 5 {sum(times[5:]):.2f} s",
+    )
     assert sum(times[:5]) < 1.0 and sum(times[5:]) >= 1.0
     ok = WsClient(srv.ws_url, srv.token, "viewer")
     assert ok.welcome["type"] == "welcome"

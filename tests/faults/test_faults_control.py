@@ -7,12 +7,11 @@ import time
 
 import numpy as np
 import pytest
+from faults_helpers import NEAR, WsClient, ensure_idle, fault_server, figure, reachable_tip_mm, start_actuating_move  # noqa: F401
 
-from faults_helpers import (NEAR, WsClient, ensure_idle, fault_server, figure, reachable_tip_mm,  # noqa: F401
-                            start_actuating_move)
 from softtwin import kinematics as kin
-from softtwin.move import SimSession
 from softtwin.model.actuator import Valve
+from softtwin.move import SimSession
 
 MM = 1e-3
 
@@ -30,8 +29,10 @@ def _target(robot, seed):
     return kin.fk_lengths(geo, np.random.default_rng(seed).uniform(lo + 0.5 * (hi - lo), hi)).p_tip
 
 
-@pytest.mark.parametrize("sensor,fault", [("tof", "zero"), ("tof", "max"), ("tof", "freeze"),
-                                          ("tof", "outliers_x10"), ("imu", "freeze"), ("imu", "silent")])
+@pytest.mark.parametrize(
+    "sensor,fault",
+    [("tof", "zero"), ("tof", "max"), ("tof", "freeze"), ("tof", "outliers_x10"), ("imu", "freeze"), ("imu", "silent")],
+)
 def test_f08_sensor_fault_stops_inflation(robot, sensor, fault):
     geo = kin.Geometry.of(robot)
     lo, hi = geo.flat_limits()
@@ -42,13 +43,15 @@ def test_f08_sensor_fault_stops_inflation(robot, sensor, fault):
     t_fault = s.now
     status = s.run_for(3.0)
     late_inf = [e for e in s.sim.valve_log if e.t_s > t_fault + 0.05 and e.state == Valve.INFLATE]
-    first_inf_after = min((e.t_s - t_fault for e in late_inf), default=None)
     over = [e for e in s.sim.limit_log if e.kind in ("over_max", "burst")]
     detect = (s.loop.t_end - t_fault) * 1e3 if s.loop.t_end is not None else float("nan")
-    figure(f"8 {sensor} {fault}", f"move ended {str(status.mode)!r} {detect:.0f} ms after the fault "
-           f"({status.reason[:60]!r}); inflations started "
-           f">50 ms after the fault: {len(late_inf)}; over-limit events {len(over)}; "
-           f"max length {s.sim.lengths().max() * 1e3:.1f} mm (limit {hi.max() * 1e3:.1f})")
+    figure(
+        f"8 {sensor} {fault}",
+        f"move ended {str(status.mode)!r} {detect:.0f} ms after the fault "
+        f"({status.reason[:60]!r}); inflations started "
+        f">50 ms after the fault: {len(late_inf)}; over-limit events {len(over)}; "
+        f"max length {s.sim.lengths().max() * 1e3:.1f} mm (limit {hi.max() * 1e3:.1f})",
+    )
     assert over == [] and np.all(s.sim.lengths() <= hi + 0.1 * MM)
     assert status.mode == "failed" and late_inf == []
     if fault == "freeze":  # the loop names the sensor (the server marks it frozen)
@@ -67,8 +70,11 @@ def test_f08_ten_times_the_outlier_rate_is_gated_and_the_move_goes_on_safely(rob
     status = s.run_for(20.0)
     true_err = float(np.linalg.norm(s.sim.truth().p_tip - target))
     over = [e for e in s.sim.limit_log if e.kind in ("over_max", "burst")]
-    figure("8 tof outliers x10 rate", f"move ended {str(status.mode)!r} in {status.elapsed_s:.1f} s, true error "
-           f"{true_err * 1e3:.2f} mm, over-limit events {len(over)}")
+    figure(
+        "8 tof outliers x10 rate",
+        f"move ended {str(status.mode)!r} in {status.elapsed_s:.1f} s, true error "
+        f"{true_err * 1e3:.2f} mm, over-limit events {len(over)}",
+    )
     assert status.mode == "reached" and true_err <= 3.0 * MM
     assert over == [] and np.all(s.sim.lengths() <= hi + 0.1 * MM)
 
@@ -88,8 +94,10 @@ def test_f08_a_frozen_sensor_is_marked_invalid_on_the_server_until_its_reading_c
         ev = op.seen(lambda m: m["type"] == "event" and m["kind"] == "sensor_invalid", timeout=6)
         detect = time.monotonic() - t_fault
         name = {"imu": "IMU", "tof": "TOF"}[sensor]
-        marked = op.seen(lambda m: m["type"] == "event" and m["kind"] == "sensor_invalid"
-                         and f"(frozen: {name} 2" in m["message"], timeout=2)
+        marked = op.seen(
+            lambda m: m["type"] == "event" and m["kind"] == "sensor_invalid" and f"(frozen: {name} 2" in m["message"],
+            timeout=2,
+        )
         assert marked["data"]["modules"] == [2]
         st = op.state(lambda s: s["mode"] != "moving" and not s["sensors"][1][f"{sensor}_ok"], timeout=2)
         assert not st["valid"] and st["sensors"][0][f"{sensor}_ok"]
@@ -103,9 +111,12 @@ def test_f08_a_frozen_sensor_is_marked_invalid_on_the_server_until_its_reading_c
         t_clear = time.monotonic()
         op.state(lambda s: s["valid"] and s["sensors"][1][f"{sensor}_ok"], timeout=4)
         back = time.monotonic() - t_clear
-        figure(f"8 {sensor} frozen, server", f"move stopped {detect * 1e3:.0f} ms after the freeze ({ev['message'][:50]!r}); "
-               f"{marked['message']!r}; the next move refused not_ready; valid again {back * 1e3:.0f} ms after it "
-               "read again")
+        figure(
+            f"8 {sensor} frozen, server",
+            f"move stopped {detect * 1e3:.0f} ms after the freeze ({ev['message'][:50]!r}); "
+            f"{marked['message']!r}; the next move refused not_ready; valid again {back * 1e3:.0f} ms after it "
+            "read again",
+        )
         op.send({"type": "move", "position_mm": reachable_tip_mm(srv.service.robot, NEAR)})
         ev = op.recv_until(lambda m: m["type"] in ("event", "error") and m.get("kind") != "geometry", 5)
         assert ev["type"] == "event" and ev["kind"] == "move_started", ev

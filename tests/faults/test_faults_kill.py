@@ -23,8 +23,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from faults_helpers import FAR_TARGETS, WsClient, figure, reachable_tip_mm, wait_for
+
 from softtwin import protocol as p
 from softtwin.robot import load_robot
 
@@ -60,8 +60,13 @@ class TwinProcess:
         env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "softtwin.server.sim", "--robot", str(ROBOT), "--events"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-            text=True, env=env, cwd=str(REPO))
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+            env=env,
+            cwd=str(REPO),
+        )
         self.n = robot.n_actuators
         self.offsets = np.concatenate([[0], np.cumsum(robot.actuator_counts)[:-1]]).astype(int)
         self.valves: list[tuple[float, int, str]] = []
@@ -126,10 +131,29 @@ class ServerProcess:
         env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
         self.log = tempfile.TemporaryFile(mode="w+")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "softtwin.serve", "--serial", serial_port, "--port", "0",
-             "--robot", str(ROBOT), "--no-record", "--token", TOKEN, "--log-level", "WARNING"],
-            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=self.log, text=True,
-            env=env, cwd=str(REPO))
+            [
+                sys.executable,
+                "-m",
+                "softtwin.serve",
+                "--serial",
+                serial_port,
+                "--port",
+                "0",
+                "--robot",
+                str(ROBOT),
+                "--no-record",
+                "--token",
+                TOKEN,
+                "--log-level",
+                "WARNING",
+            ],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=self.log,
+            text=True,
+            env=env,
+            cwd=str(REPO),
+        )
         urls: queue.SimpleQueue = queue.SimpleQueue()
 
         def read():
@@ -251,11 +275,13 @@ def test_f15_server_killed_mid_pulse_firmware_closes_valves_and_the_restart_is_d
         at_kill = [(tc, allowed) for _, _, t_open, tc, allowed in openings if t_open < t_kill <= tc]
         by_pulse_end = all(tc >= allowed - 0.002 for tc, allowed in at_kill)
         cause = "their pulses ended" if by_pulse_end else "the firmware's watchdog cut the pulse"
-        assert t_closed - t_last_sent <= WATCHDOG_S + TWIN_TOL_S, \
-            f"{dt_closed * 1e3:.1f} ms from the kill to all closed ({(t_closed - t_last_sent) * 1e3:.1f} ms " \
+        assert t_closed - t_last_sent <= WATCHDOG_S + TWIN_TOL_S, (
+            f"{dt_closed * 1e3:.1f} ms from the kill to all closed ({(t_closed - t_last_sent) * 1e3:.1f} ms "
             "after the killed server's last frame reached the firmware)"
-        assert by_pulse_end or dt_watchdog <= WATCHDOG_S + TWIN_TOL_S, \
+        )
+        assert by_pulse_end or dt_watchdog <= WATCHDOG_S + TWIN_TOL_S, (
             f"the watchdog closed {dt_watchdog * 1e3:.1f} ms after the last host frame"
+        )
 
         # ---------------------------------------------------------------- the restart: disarmed
         srv2 = ServerProcess(twin.port)
@@ -295,13 +321,15 @@ def test_f15_server_killed_mid_pulse_firmware_closes_valves_and_the_restart_is_d
         assert all(tc is not None for _, _, _, tc, _ in openings)
         overrun = max((tc - allowed) for _, _, _, tc, allowed in openings)
 
-        figure("15 server SIGKILL",
-               f"valves at the kill {state_at_kill}; all closed by the firmware {dt_closed * 1e3:.1f} ms "
-               f"after the SIGKILL (limit 300 ms), {dt_watchdog * 1e3:.1f} ms after the last host frame it "
-               f"received ({last_rx[1]}; {len(late_rx)} frame(s) still in the pty at the kill): {cause}; "
-               f"{len(openings)} valve openings in the session, longest overrun of a commanded pulse "
-               f"{overrun * 1e3:+.1f} ms; restart: modes {sorted(modes)} for 1 s, frames at the firmware "
-               f"{verbs_after}, no INF/VNT, no target; a new move is accepted and pulses")
+        figure(
+            "15 server SIGKILL",
+            f"valves at the kill {state_at_kill}; all closed by the firmware {dt_closed * 1e3:.1f} ms "
+            f"after the SIGKILL (limit 300 ms), {dt_watchdog * 1e3:.1f} ms after the last host frame it "
+            f"received ({last_rx[1]}; {len(late_rx)} frame(s) still in the pty at the kill): {cause}; "
+            f"{len(openings)} valve openings in the session, longest overrun of a commanded pulse "
+            f"{overrun * 1e3:+.1f} ms; restart: modes {sorted(modes)} for 1 s, frames at the firmware "
+            f"{verbs_after}, no INF/VNT, no target; a new move is accepted and pulses",
+        )
         assert overrun <= TWIN_TOL_S, f"a pulse ran {overrun * 1e3:.1f} ms longer than commanded"
     finally:
         for c in clients:

@@ -10,12 +10,24 @@ import time
 import tracemalloc
 
 import pytest
+from faults_helpers import (  # noqa: F401
+    FAR,
+    NEAR,
+    WsClient,
+    actuation_after,
+    fault_clients,
+    fault_server,
+    figure,
+    lines_after,
+    reachable_tip_mm,
+    start_actuating_move,
+    start_move,
+    wait_actuating,
+    wait_for,
+    wait_lines,
+)
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
-
-from faults_helpers import (FAR, NEAR, WsClient, actuation_after, fault_clients, fault_server,  # noqa: F401
-                            figure, lines_after, reachable_tip_mm, start_actuating_move, start_move, wait_actuating,
-                            wait_for, wait_lines)
 
 IDLE = "------"
 
@@ -63,8 +75,11 @@ def test_f02_operator_socket_open_but_silent(fault_server, fault_clients):
     assert ev["kind"] == "operator_lost", ev
     closes = wait_lines(srv.twin, t_last, {"CLOSE"})
     dt = closes[0][0] - t_last
-    figure("2 silent operator", f"CLOSE at the firmware {dt * 1e3:.1f} ms after the last message "
-           "(limit 500 ms of silence + 100 ms; the WebSocket ping time-out is 20 s)")
+    figure(
+        "2 silent operator",
+        f"CLOSE at the firmware {dt * 1e3:.1f} ms after the last message "
+        "(limit 500 ms of silence + 100 ms; the WebSocket ping time-out is 20 s)",
+    )
     assert 0.5 <= dt <= 0.6
     assert not op.ws.protocol.state.name == "CLOSED"  # the socket is still open: not the 20 s ping
     _no_resume(srv, closes[0][0] + 0.01)
@@ -100,8 +115,10 @@ def test_f03_stop_lost_while_the_web_client_keeps_heartbeating(fault_server, fau
     closes = wait_lines(srv.twin, t_stop, {"CLOSE"}, 1.0)
     assert closes, "no CLOSE reached the robot"
     dt = closes[0][0] - t_stop
-    figure("3 stop lost (web client heartbeats on)",
-           f"CLOSE {dt * 1e3:.1f} ms after the lost stop (the next heartbeat names no move; limit 500 ms)")
+    figure(
+        "3 stop lost (web client heartbeats on)",
+        f"CLOSE {dt * 1e3:.1f} ms after the lost stop (the next heartbeat names no move; limit 500 ms)",
+    )
     assert dt <= 0.5
     ev = op.recv_until(lambda m: m["type"] == "event" and m["kind"] == "stopped", 2)
     assert ev["data"]["move_id"] == 41 and ev["data"]["heartbeat_move"] is None
@@ -113,14 +130,15 @@ def _nothing_after_the_estop_but_a_pulse_already_on_its_way(twin) -> None:
     """The host frames after the last move's first ``ESTOP``: no ``CLOSE`` (it would end the
     venting); a pulse is allowed only if it had passed the arm check before the e-stop (it may
     reach the firmware just after the ``ESTOP``, which refuses it) and an ``ESTOP`` follows it."""
+
     def after_estop():
         verbs = [line.split(b" ", 1)[0].decode("ascii", "replace") for _, line in list(twin.lines_in)]
         start = max(i for i, v in enumerate(verbs) if v == "RESET") + 1 if "RESET" in verbs else 0
-        return verbs[verbs.index("ESTOP", start) + 1:]
+        return verbs[verbs.index("ESTOP", start) + 1 :]
 
     def settled(after):  # no pulse, or the ESTOP sent again after it has arrived
         pulses = [i for i, v in enumerate(after) if v in ("INF", "VNT")]
-        return not pulses or "ESTOP" in after[pulses[-1] + 1:]
+        return not pulses or "ESTOP" in after[pulses[-1] + 1 :]
 
     wait_for(lambda: settled(after_estop()), 1.0)
     after = after_estop()
@@ -153,8 +171,14 @@ def test_f18_estop_vents_every_valve_within_100_ms_on_the_twin(fault_server, fau
         time.sleep(0.05)
         op.send({"type": "reset"})
         assert op.recv_until(lambda m: m["type"] == "event" and m["kind"] == "reset", 5)
-    figure("18 e-stop", "; ".join(f"from the {r}: ESTOP at the firmware {w:.1f} ms, every valve venting "
-                                  f"on the twin {v:.1f} ms after the send (limit 100 ms)" for r, w, v in figures))
+    figure(
+        "18 e-stop",
+        "; ".join(
+            f"from the {r}: ESTOP at the firmware {w:.1f} ms, every valve venting "
+            f"on the twin {v:.1f} ms after the send (limit 100 ms)"
+            for r, w, v in figures
+        ),
+    )
 
 
 # ------------------------------------------------------------------ 12. two operators
@@ -166,10 +190,16 @@ def test_f12_two_operators_one_lease_no_interleaving_either_can_estop(fault_serv
     target_a = start_actuating_move(a, srv)
     refused = []
     tgt_b = reachable_tip_mm(srv.service.robot, NEAR)
-    for msg in ({"type": "move", "position_mm": tgt_b}, {"type": "set_target", "position_mm": tgt_b},
-                {"type": "stop"}, {"type": "reset"}, {"type": "set_observer", "name": "rigid"},
-                {"type": "set_geometry", "robot": srv.service.robot.to_dict()},
-                {"type": "lease", "action": "acquire"}, {"type": "lease", "action": "release"}):
+    for msg in (
+        {"type": "move", "position_mm": tgt_b},
+        {"type": "set_target", "position_mm": tgt_b},
+        {"type": "stop"},
+        {"type": "reset"},
+        {"type": "set_observer", "name": "rigid"},
+        {"type": "set_geometry", "robot": srv.service.robot.to_dict()},
+        {"type": "lease", "action": "acquire"},
+        {"type": "lease", "action": "release"},
+    ):
         b.send(msg)
         e = b.recv_until(lambda m: m["type"] == "error", 3)
         refused.append(e["code"])
@@ -181,8 +211,11 @@ def test_f12_two_operators_one_lease_no_interleaving_either_can_estop(fault_serv
     t0 = b.send({"type": "estop"})  # B can e-stop A's move
     assert wait_for(lambda: srv.twin.valve_states() == "VVVVVV", 0.5)
     dt = time.monotonic() - t0
-    figure("12 two operators", f"B welcomed as viewer, {len(refused)}/{len(refused)} of B's operator "
-           f"messages refused ({sorted(set(refused))}), B's e-stop vented in {dt * 1e3:.1f} ms")
+    figure(
+        "12 two operators",
+        f"B welcomed as viewer, {len(refused)}/{len(refused)} of B's operator "
+        f"messages refused ({sorted(set(refused))}), B's e-stop vented in {dt * 1e3:.1f} ms",
+    )
     a.stop_heartbeats()
 
 
@@ -191,10 +224,15 @@ def test_f14_no_token_wrong_token_foreign_origin_reach_nothing(fault_server):
     srv = fault_server
     t0 = time.monotonic()
     attempts = 0
-    for first in ({"type": "hello", "role": "operator"}, {"type": "hello", "token": "nope", "role": "operator"},
-                  {"type": "hello", "token": srv.token[:-1], "role": "operator"},
-                  {"type": "hello", "token": None, "role": "operator"}, {"type": "estop"},
-                  {"type": "move", "position_mm": [0, 0, 100]}, "not json"):
+    for first in (
+        {"type": "hello", "role": "operator"},
+        {"type": "hello", "token": "nope", "role": "operator"},
+        {"type": "hello", "token": srv.token[:-1], "role": "operator"},
+        {"type": "hello", "token": None, "role": "operator"},
+        {"type": "estop"},
+        {"type": "move", "position_mm": [0, 0, 100]},
+        "not json",
+    ):
         attempts += 1
         with connect(srv.ws_url, open_timeout=5) as ws:
             ws.send(first if isinstance(first, str) else json.dumps(first))
@@ -215,8 +253,11 @@ def test_f14_no_token_wrong_token_foreign_origin_reach_nothing(fault_server):
         assert e.value.response.status_code == 403
     time.sleep(0.2)
     reached = [v for _, v in lines_after(srv.twin, t0) if v not in ("HB",)]
-    figure("14 auth", f"{attempts} refused attempts (4001 / HTTP 403); host frames other than the link's "
-           f"own HB at the firmware meanwhile: {len(reached)}")
+    figure(
+        "14 auth",
+        f"{attempts} refused attempts (4001 / HTTP 403); host frames other than the link's "
+        f"own HB at the firmware meanwhile: {len(reached)}",
+    )
     assert reached == []
     assert srv.service.mode_api in ("idle", "stopped") and not srv.service.clients
 
@@ -281,8 +322,11 @@ def test_f09_invalid_targets_are_refused_and_nothing_is_sent(fault_server, fault
     time.sleep(0.3)
     sent = actuation_after(srv.twin, t0)
     s = op.state()
-    figure("9 invalid targets", f"{n} bad set_target/move refused {codes} (+ z=-100 mm: preview unreachable, "
-           f"move unreachable); pulses sent on serial: {len(sent)}")
+    figure(
+        "9 invalid targets",
+        f"{n} bad set_target/move refused {codes} (+ z=-100 mm: preview unreachable, "
+        f"move unreachable); pulses sent on serial: {len(sent)}",
+    )
     assert sent == [] and s["mode"] in ("idle", "stopped")
 
 
@@ -326,8 +370,11 @@ def test_f16_wall_clock_jumps_and_a_headset_clock_off_by_10_s(fault_server, faul
     assert ev["kind"] == "operator_lost", f"the move ended {ev['kind']} first: the test is void"
     closes = wait_lines(srv.twin, t_last, {"CLOSE"}, 1.0)
     dt = closes[0][0] - t_last if closes else float("nan")
-    figure("16 clocks", f"0.75 s of heartbeats with t_ms +-10 s off and wall-clock jumps of +-1 h: "
-           f"{len(false_stop)} false time-outs; then silence -> CLOSE after {dt * 1e3:.1f} ms (limit 600)")
+    figure(
+        "16 clocks",
+        f"0.75 s of heartbeats with t_ms +-10 s off and wall-clock jumps of +-1 h: "
+        f"{len(false_stop)} false time-outs; then silence -> CLOSE after {dt * 1e3:.1f} ms (limit 600)",
+    )
     assert not false_stop and moving
     assert closes and 0.5 <= dt <= 0.6
 
@@ -358,20 +405,24 @@ def test_f11_1000_messages_per_s_are_rate_limited_latest_wins_queue_bounded(faul
             break
     op.send({"type": "move", "position_mm": last})
     time.sleep(0.3)
-    s = op.state()
+    op.state()
     tgt = srv.call(lambda: srv.service.target.position * 1e3)
     errors = [m for m in op.received if m["type"] == "error" and m["code"] == "rate_limited"]
     superseded = [m for m in op.received if m["type"] == "error" and m["code"] == "busy"]
     pulses = actuation_after(srv.twin, t0)
     frames = [v for _, v in lines_after(srv.twin, t0) if v != "HB"]
     t_span = max(time.monotonic() - t0, 1e-3)
-    figure("11 flood", f"{sent} messages in {dt_flood * 1e3:.0f} ms ({sent / dt_flood:.0f}/s): "
-           f"{len(errors)} rate_limited answers, {len(superseded)} accepted moves superseded before they "
-           f"started, the latest move's target is the target; pulses on serial "
-           f"{len(pulses)} in {t_span:.2f} s ({len(pulses) / t_span:.0f}/s), host frames (not HB) {len(frames)}, "
-           f"link pending commands max {max_pending}")
+    figure(
+        "11 flood",
+        f"{sent} messages in {dt_flood * 1e3:.0f} ms ({sent / dt_flood:.0f}/s): "
+        f"{len(errors)} rate_limited answers, {len(superseded)} accepted moves superseded before they "
+        f"started, the latest move's target is the target; pulses on serial "
+        f"{len(pulses)} in {t_span:.2f} s ({len(pulses) / t_span:.0f}/s), host frames (not HB) {len(frames)}, "
+        f"link pending commands max {max_pending}",
+    )
     assert errors and list(tgt) == pytest.approx(last, abs=1e-6)
     from collections import Counter
+
     figure("11 flood", f"host frames by verb: {dict(Counter(frames))}")
     assert len(frames) <= 100 + 100 * t_span + 20  # bounded by the rate limit, not the client's 1000/s
     assert max_pending <= 16
@@ -425,9 +476,12 @@ def test_f13_huge_nested_and_compressed_messages_close_only_that_connection(faul
         tracemalloc.stop()
     other.state(timeout=2)  # the others keep their stream
     extra_mib = (peak - base) / 2**20
-    figure("13 big messages", f"{results}; the viewer beside kept its stream; peak Python memory of "
-           f"the whole test process above its start {extra_mib:.1f} MiB (the 8 MiB bomb's own copies "
-           "is the test's own allocation)")
+    figure(
+        "13 big messages",
+        f"{results}; the viewer beside kept its stream; peak Python memory of "
+        f"the whole test process above its start {extra_mib:.1f} MiB (the 8 MiB bomb's own copies "
+        "is the test's own allocation)",
+    )
     assert results["2 MiB"] == 1009
     assert results["nested 30000"] in ("bad_json", "bad_message")
     assert results["nested object 5000"] in ("bad_json", "bad_message")
@@ -449,8 +503,11 @@ def test_f17_event_loop_blocked_stops_actuation(fault_server, fault_clients):
     dt = closes[0][0] - t0
     s = op.state(lambda s: s["mode"] != "moving", 2)
     late = [v for tt, v in actuation_after(srv.twin, closes[0][0] + 0.001)]
-    figure("17 blocked loop", f"loop blocked 500 ms: CLOSE from the watchdog thread {dt * 1e3:.1f} ms after "
-           f"the block began (stall limit 300 ms), mode {s['mode']}, pulses after it {len(late)}")
+    figure(
+        "17 blocked loop",
+        f"loop blocked 500 ms: CLOSE from the watchdog thread {dt * 1e3:.1f} ms after "
+        f"the block began (stall limit 300 ms), mode {s['mode']}, pulses after it {len(late)}",
+    )
     assert dt <= 0.3 + 0.08 and s["mode"] == "stopped" and srv.service.watchdog.stalls > stalls
     assert late == []
     op.stop_heartbeats()

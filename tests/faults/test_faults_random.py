@@ -54,14 +54,14 @@ from collections import Counter
 
 import numpy as np
 import pytest
-
 from faults_helpers import figure
+
 from softtwin import kinematics as kin
 from softtwin import protocol as p
+from softtwin.model.actuator import ActuatorParams, Valve, replay
 from softtwin.move import SimSession
 from softtwin.robot import RobotError, default_robot_path, load_robot, robot_from_dict
 from softtwin.twin.firmware import FILL_UNITS_PER_INFLATE_MS, FILL_UNITS_PER_VENT_MS
-from softtwin.model.actuator import ActuatorParams, Valve, replay
 
 MM = 1e-3
 N_SEQUENCES = 10_000
@@ -89,8 +89,9 @@ def _valid_edit(rng, robot, phys) -> dict:
         d.setdefault("actuator", {})["burst_length_mm"] = burst
     for _ in range(int(rng.integers(1, 4))):
         m = d["modules"][int(rng.integers(len(d["modules"])))]
-        what = rng.choice(["lmin", "lmax", "limits", "radius", "height", "tool", "name"],
-                          p=[0.18, 0.25, 0.17, 0.15, 0.12, 0.08, 0.05])
+        what = rng.choice(
+            ["lmin", "lmax", "limits", "radius", "height", "tool", "name"], p=[0.18, 0.25, 0.17, 0.15, 0.12, 0.08, 0.05]
+        )
         if what in ("lmin", "limits"):
             m["length_min_mm"] = round(float(rng.uniform(40.0, 52.0)), 2)
         if what in ("lmax", "limits"):
@@ -246,10 +247,16 @@ class _Recorder:
             j = self.fw.index(cmd.module, cmd.actuator)
             if verb == "INF":
                 loop = self.s.loop
-                self.belief[len(self.log)] = (float(loop.estimated_lengths[j]), float(math.sqrt(loop.bias_var[j])),
-                                              float(loop.gain[0, j]), loop.limit_sigmas)
+                self.belief[len(self.log)] = (
+                    float(loop.estimated_lengths[j]),
+                    float(math.sqrt(loop.bias_var[j])),
+                    float(loop.gain[0, j]),
+                    loop.limit_sigmas,
+                )
                 # the room the loop counts on against the firmware's counter (which refuses past fill_max)
-                self.room_gap_s = min(self.room_gap_s, float(loop.budget.fill_s[j]) - self.fw.valves.fill_exact_ms(j) / 1e3)
+                self.room_gap_s = min(
+                    self.room_gap_s, float(loop.budget.fill_s[j]) - self.fw.valves.fill_exact_ms(j) / 1e3
+                )
             self.log.append((t, verb, j, int(cmd.ms), int(now)))
         elif isinstance(cmd, (p.CloseFrame, p.EstopFrame)):
             self.log.append((t, type(cmd).__name__[:-5].upper(), -1, 0, int(now)))
@@ -350,8 +357,16 @@ def run_sequences(n: int = N_SEQUENCES, seed: int = SEED, fill_max_ms: int | Non
     s.loop.stop()
     s.run_for(6.0)  # the last pulses end, creep plays out (the checks look up to 5 s after an INF)
     rec.final()
-    return {"session": s, "rec": rec, "in_force": in_force, "counts": c, "ends": ends,
-            "refusals": refusals, "wall_s": time.perf_counter() - t_wall, "phys": phys}
+    return {
+        "session": s,
+        "rec": rec,
+        "in_force": in_force,
+        "counts": c,
+        "ends": ends,
+        "refusals": refusals,
+        "wall_s": time.perf_counter() - t_wall,
+        "phys": phys,
+    }
 
 
 # ------------------------------------------------------------------------------ the checks
@@ -378,8 +393,11 @@ def _true_lengths(sim, t_s: np.ndarray) -> np.ndarray:
         per[e.actuator].append((e.t_s, int(e.state)))
     for j in range(N):
         ev = per[j]
-        pulses = [(t, v, (ev[k + 1][0] if k + 1 < len(ev) else sim.t_s + 1.0) - t)
-                  for k, (t, v) in enumerate(ev) if v != int(Valve.CLOSED)]
+        pulses = [
+            (t, v, (ev[k + 1][0] if k + 1 < len(ev) else sim.t_s + 1.0) - t)
+            for k, (t, v) in enumerate(ev)
+            if v != int(Valve.CLOSED)
+        ]
         out[:, j], _ = replay(sim.actuator_params[j], pulses, t_s, t0_s=0.0)
     return out
 
@@ -405,7 +423,7 @@ def _fill_from_commands(log, n: int, pulse_max_ms: int) -> tuple[np.ndarray, int
         state[j] = (v, now, t0 + d - now) if now < t0 + d else (0, 0, 0)
 
     for _, verb, j, ms, now in log:
-        for k in (range(n) if j < 0 else [j]):
+        for k in range(n) if j < 0 else [j]:
             run_to(k, now)
         if verb in ("INF", "VNT"):
             state[j] = (1 if verb == "INF" else -1, now, ms)
@@ -469,7 +487,7 @@ def check(r: dict) -> dict:
         later = [u for u in by_j[j] if u > t]
         end = min(t + ms / 1000.0 + dead + 5.0, (later[0] + dead) if later else math.inf)
         a, b = np.searchsorted(grid, [t, end])
-        win = _described(robot, phys, L[a:b + 1])
+        win = _described(robot, phys, L[a : b + 1])
         margin = float(win[:, j].max() - hi[j])
         margins.append(margin)
         m = int(np.searchsorted(sim.geo.offsets, j, side="right")) - 1  # its module
@@ -482,13 +500,27 @@ def check(r: dict) -> dict:
         z.append(low / sd)
         if margin > 0:
             rise = float(win[:, j].max() - win[0, j])  # what the pulse (and creep) added
-            over.append({"t_s": t, "actuator": j, "ms": ms, "over_mm": margin / MM, "estimate_low_mm": low / MM,
-                         "sigma_mm": sd / MM, "sigmas": k, "gain": g, "rise_mm": rise / MM})
+            over.append(
+                {
+                    "t_s": t,
+                    "actuator": j,
+                    "ms": ms,
+                    "over_mm": margin / MM,
+                    "estimate_low_mm": low / MM,
+                    "sigma_mm": sd / MM,
+                    "sigmas": k,
+                    "gain": g,
+                    "rise_mm": rise / MM,
+                }
+            )
             # the loop kept estimate + g * effect + k sigma within the limit: only an estimate low by
             # more than k sigma (or a fill gain learned too low) can take the truth past it
             explained = low - k * sd + max(0.0, 1.0 - g) * rise + EXPLAIN_TOL_M
-            assert margin <= explained, ("an INF passed the limit in force further than its estimate explains",
-                                         over[-1], robot.to_dict())
+            assert margin <= explained, (
+                "an INF passed the limit in force further than its estimate explains",
+                over[-1],
+                robot.to_dict(),
+            )
     out["margins"] = np.array(margins)
     out["over"] = over
     out["z"] = np.array(z)
@@ -524,39 +556,57 @@ def test_f10_10000_random_sequences_of_small_moves_and_geometry_edits_stay_withi
         over = out["over"]
         worst = max(out["margins"], default=-math.inf) / MM
         name = f"10 random sequences, fill_max {fw.limits.fill_max_ms} ms"
-        figure(name,
-               f"{c['sequences']} sequences in {r['wall_s']:.1f} s wall ({s.now:.0f} s virtual): "
-               f"{c['moves']} moves ({c['moves_started']} started, {c['moves_refused']} refused; "
-               f"{c['moves_past_limit']} past a limit, {c['moves_off_set']} off the reachable set, "
-               f"{c['moves_replacing']} replacing a move, {c['stops_cut_short']} cut short by a stop); "
-               f"{c['edits']} edits ({c['edits_accepted']} accepted, {c['edits_refused_invalid']} refused invalid, "
-               f"{c['edits_refused_busy']} refused busy)")
-        figure(name,
-               f"firmware executed {out['pulses']} pulses ({out['inf']} INF), longest {out['longest_ms']} ms "
-               f"(pulse_max {fw.limits.pulse_max_ms}), max fill {out['max_fill_ms']:.0f} ms "
-               f"(fill_max {fw.limits.fill_max_ms}), NAKs {s.device.counters.naks}, loop's fill count vs the "
-               f"firmware's at least {out['room_gap_ms']:+.1f} ms; true length max {out['max_true_mm']:.1f} mm "
-               f"(burst {s.sim.actuator_params[0].burst_length_mm:g}), burst events 0, over the physical "
-               f"length_max {out['over_max']} (each after an INF the description in force allowed); INF true "
-               f"peak past the limit in force: {len(over)} of {out['inf']}, worst {worst:+.2f} mm" + "".join(
-                   f"; at {o['t_s']:.2f} s actuator {o['actuator']} +{o['over_mm']:.2f} mm, its estimate "
-                   f"{o['estimate_low_mm']:.2f} mm low (sigma {o['sigma_mm']:.2f})" for o in over))
+        figure(
+            name,
+            f"{c['sequences']} sequences in {r['wall_s']:.1f} s wall ({s.now:.0f} s virtual): "
+            f"{c['moves']} moves ({c['moves_started']} started, {c['moves_refused']} refused; "
+            f"{c['moves_past_limit']} past a limit, {c['moves_off_set']} off the reachable set, "
+            f"{c['moves_replacing']} replacing a move, {c['stops_cut_short']} cut short by a stop); "
+            f"{c['edits']} edits ({c['edits_accepted']} accepted, {c['edits_refused_invalid']} refused invalid, "
+            f"{c['edits_refused_busy']} refused busy)",
+        )
+        figure(
+            name,
+            f"firmware executed {out['pulses']} pulses ({out['inf']} INF), longest {out['longest_ms']} ms "
+            f"(pulse_max {fw.limits.pulse_max_ms}), max fill {out['max_fill_ms']:.0f} ms "
+            f"(fill_max {fw.limits.fill_max_ms}), NAKs {s.device.counters.naks}, loop's fill count vs the "
+            f"firmware's at least {out['room_gap_ms']:+.1f} ms; true length max {out['max_true_mm']:.1f} mm "
+            f"(burst {s.sim.actuator_params[0].burst_length_mm:g}), burst events 0, over the physical "
+            f"length_max {out['over_max']} (each after an INF the description in force allowed); INF true "
+            f"peak past the limit in force: {len(over)} of {out['inf']}, worst {worst:+.2f} mm"
+            + "".join(
+                f"; at {o['t_s']:.2f} s actuator {o['actuator']} +{o['over_mm']:.2f} mm, its estimate "
+                f"{o['estimate_low_mm']:.2f} mm low (sigma {o['sigma_mm']:.2f})"
+                for o in over
+            ),
+        )
         zs = out["z"]
-        figure(name, f"the loop's estimate at each INF, (truth - estimate) / sigma: mean {zs.mean():+.2f}, "
-               f"standard deviation {zs.std():.2f}, above 2: {(zs > 2).mean() * 100:.1f} %, above "
-               f"{s.loop.limit_sigmas:g} (its bound): {(zs > s.loop.limit_sigmas).mean() * 100:.2f} %, largest {zs.max():.2f}")
+        figure(
+            name,
+            f"the loop's estimate at each INF, (truth - estimate) / sigma: mean {zs.mean():+.2f}, "
+            f"standard deviation {zs.std():.2f}, above 2: {(zs > 2).mean() * 100:.1f} %, above "
+            f"{s.loop.limit_sigmas:g} (its bound): {(zs > s.loop.limit_sigmas).mean() * 100:.2f} %, largest "
+            f"{zs.max():.2f}",
+        )
         figure(name, "moves ended: " + ", ".join(f"{k} {v}" for k, v in ends.most_common()))
         by_key: dict[str, list[str]] = {}
         for msg in r["refusals"]:
             key = re.match(r"set_geometry: (?:modules\[\d+\]\.)?([a-z_]+(?:\.[a-z_]+)?)", msg).group(1)
             by_key.setdefault(key, []).append(msg)
-        figure(name, f"invalid edits refused ({len(r['refusals'])}), by key: "
-               + ", ".join(f"{k} {len(v)}" for k, v in sorted(by_key.items())) + "; e.g. "
-               + " | ".join(by_key[k][0] for k in ("length_max_mm", "modules", "radius_mm") if k in by_key))
+        figure(
+            name,
+            f"invalid edits refused ({len(r['refusals'])}), by key: "
+            + ", ".join(f"{k} {len(v)}" for k, v in sorted(by_key.items()))
+            + "; e.g. "
+            + " | ".join(by_key[k][0] for k in ("length_max_mm", "modules", "radius_mm") if k in by_key),
+        )
         assert c["sequences"] == n
         assert s.loop.status().mode != "moving"
     wall = time.perf_counter() - t_wall
-    figure("10 random sequences", f"{total['sequences']} sequences, {total['moves']} moves, {total['edits']} edits "
-           f"({total['edits_accepted']} accepted, {total['edits_refused_invalid']} + {total['edits_refused_busy']} "
-           f"refused invalid + busy), {total['pulses']} pulses ({total['inf']} INF, {total['over']} past the limit "
-           f"in force, each explained by its estimate), {total['virtual_s']:.0f} s virtual in {wall:.1f} s wall")
+    figure(
+        "10 random sequences",
+        f"{total['sequences']} sequences, {total['moves']} moves, {total['edits']} edits "
+        f"({total['edits_accepted']} accepted, {total['edits_refused_invalid']} + {total['edits_refused_busy']} "
+        f"refused invalid + busy), {total['pulses']} pulses ({total['inf']} INF, {total['over']} past the limit "
+        f"in force, each explained by its estimate), {total['virtual_s']:.0f} s virtual in {wall:.1f} s wall",
+    )

@@ -7,8 +7,16 @@ import random
 import time
 import tracemalloc
 
-from faults_helpers import (actuation_after, fault_clients, fault_server, figure, lines_after,  # noqa: F401
-                            start_actuating_move, wait_for)
+from faults_helpers import (  # noqa: F401
+    actuation_after,
+    fault_clients,
+    fault_server,
+    figure,
+    lines_after,
+    start_actuating_move,
+    wait_for,
+)
+
 from softtwin import protocol as p
 from softtwin.model.actuator import Valve
 
@@ -41,9 +49,12 @@ def test_f04_serial_unplugged_mid_pulse(fault_server, fault_clients):
         elif e.actuator in opened:
             longest_ms = max(longest_ms, (e.t_s - opened.pop(e.actuator)) * 1e3)
     pulse_max_ms = 2000.0  # the firmware's pulse_max_ms (VER); no pulse is ever commanded longer
-    figure("4 serial unplug", f"state unknown at the client {dt_unknown * 1e3:.0f} ms after the pull, valves "
-           f"closed on the twin {dt_closed * 1e3:.1f} ms after (the twin's unplug powers the board off); "
-           f"frames replayed after re-plug: {len(replayed)}; longest valve opening {longest_ms:.0f} ms; mode {s['mode']}")
+    figure(
+        "4 serial unplug",
+        f"state unknown at the client {dt_unknown * 1e3:.0f} ms after the pull, valves "
+        f"closed on the twin {dt_closed * 1e3:.1f} ms after (the twin's unplug powers the board off); "
+        f"frames replayed after re-plug: {len(replayed)}; longest valve opening {longest_ms:.0f} ms; mode {s['mode']}",
+    )
     assert replayed == [] and s["mode"] in ("stopped", "idle") and longest_ms <= pulse_max_ms + 1
     op.stop_heartbeats()
 
@@ -63,8 +74,11 @@ def test_f04b_host_silent_mid_pulse_firmware_watchdog_closes_within_300_ms(fault
             tripped = srv.twin.firmware.watchdog_tripped
     finally:
         srv.twin.twin.set_line_faults("rx", drop=0.0)
-    figure("4b host silent", f"valves closed by the firmware watchdog {dt * 1e3:.0f} ms after the last host "
-           f"frame could arrive (limit 300 ms + one HB period 100 ms); watchdog tripped: {tripped}")
+    figure(
+        "4b host silent",
+        f"valves closed by the firmware watchdog {dt * 1e3:.0f} ms after the last host "
+        f"frame could arrive (limit 300 ms + one HB period 100 ms); watchdog tripped: {tripped}",
+    )
     assert closed and dt <= 0.3 + 0.1
     op.stop_heartbeats()
     wait_for(lambda: srv.service.link_api_state == "ready", 6)
@@ -80,8 +94,11 @@ def test_f07_board_reset_mid_session(fault_server, fault_clients):
     s = op.state(lambda s: s["link"] == "ready" and s["valid"], 5)
     verbs = [v for tt, v in lines_after(srv.twin, t_reset)]
     during_boot = [v for tt, v in lines_after(srv.twin, t_reset) if tt < t_reset + 0.5]
-    figure("7 board reset", f"frames received by the board during its 0.5 s boot: {len(during_boot)}; "
-           f"after: {verbs[:6]}...; mode {s['mode']}")
+    figure(
+        "7 board reset",
+        f"frames received by the board during its 0.5 s boot: {len(during_boot)}; "
+        f"after: {verbs[:6]}...; mode {s['mode']}",
+    )
     # a heartbeat the link sent before it could know of the reset (it learns of it from BOOT)
     # may reach the board first (it does nothing); the first command is the fresh HELLO, and
     # nothing is replayed
@@ -112,9 +129,12 @@ def test_f07b_reset_on_open_gets_a_fresh_handshake(peter_robot=None):
             dt = time.monotonic() - t0
             assert link.state == READY and twin.resets_on_open >= 1
             during = [d for _, d, in_reset in got if in_reset]
-            figure("7b reset on open", f"handshake READY {dt * 1e3:.0f} ms after open (0.3 s bootloader), "
-                   f"bytes executed by the firmware during its boot: {sum(map(len, during))}, "
-                   f"resets on open {twin.resets_on_open}")
+            figure(
+                "7b reset on open",
+                f"handshake READY {dt * 1e3:.0f} ms after open (0.3 s bootloader), "
+                f"bytes executed by the firmware during its boot: {sum(map(len, during))}, "
+                f"resets on open {twin.resets_on_open}",
+            )
             assert during == []
         finally:
             link.close()
@@ -128,8 +148,11 @@ def _valid_firmware_lines(rng: random.Random, n: int) -> list[bytes]:
         if k == 0:
             out.append(p.TofFrame(seq, rng.randrange(2**32), 1 + rng.randrange(2), rng.randrange(8190), 0).encode())
         elif k == 1:
-            out.append(p.ImuFrame.from_si(seq, rng.random() * 100, 1 + rng.randrange(2), rng.uniform(-1, 1),
-                                          rng.uniform(-1, 1), 0).encode())
+            out.append(
+                p.ImuFrame.from_si(
+                    seq, rng.random() * 100, 1 + rng.randrange(2), rng.uniform(-1, 1), rng.uniform(-1, 1), 0
+                ).encode()
+            )
         else:
             out.append(p.encode("HB", seq) if False else p.TofFrame(seq, 5, 1, 100, 0).encode())
     return out
@@ -168,7 +191,7 @@ def test_f05_garbage_from_the_firmware_through_the_links_decoding(peter=None):
                 chunk += bytes(rng.randrange(256) for _ in range(rng.randrange(1, 60))) + b"\n"
             elif k == "partial":
                 g = rng.choice(good)
-                chunk += g[:rng.randrange(1, len(g) - 1)]  # cut: resync at the next newline
+                chunk += g[: rng.randrange(1, len(g) - 1)]  # cut: resync at the next newline
             elif k == "4k":
                 chunk += b"A" * 4096 + (b"\n" if rng.random() < 0.5 else b"")
             elif k == "nul":
@@ -191,9 +214,12 @@ def test_f05_garbage_from_the_firmware_through_the_links_decoding(peter=None):
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     c = link.counters
-    figure("5 firmware garbage", f"{n_cases} fault cases, {n_good} valid frames between them, {n_typed} frames "
-           f"decoded, corrupt {c.frames_corrupt}, invalid {c.frames_invalid}; assembler pending "
-           f"{link._asm.pending} B; peak traced memory {(peak - base) / 1024:.0f} KiB")
+    figure(
+        "5 firmware garbage",
+        f"{n_cases} fault cases, {n_good} valid frames between them, {n_typed} frames "
+        f"decoded, corrupt {c.frames_corrupt}, invalid {c.frames_invalid}; assembler pending "
+        f"{link._asm.pending} B; peak traced memory {(peak - base) / 1024:.0f} KiB",
+    )
     assert n_cases >= 100_000
     assert n_typed >= n_good  # every valid frame after a fault got through (CRLF ones count too)
     assert link._asm.pending < p.MAX_LINE
@@ -218,7 +244,6 @@ def test_f06_flipped_bits_duplicates_and_reordering_reach_the_valves_once(peter=
     valve), a duplicate answered again and not executed again, an older sequence number after a
     newer one refused STALE; checked on the twin's valve log."""
     import serial
-
     from softtwin.robot import default_robot_path, load_robot
     from softtwin.twin.pty import PtyTwin
 
@@ -238,16 +263,19 @@ def test_f06_flipped_bits_duplicates_and_reordering_reach_the_valves_once(peter=
                         pass
 
         def answers(ref: int) -> list[str]:
-            return [type(f).__name__ + (f" {f.reason}" if isinstance(f, p.NakFrame) else "")
-                    for f in got if isinstance(f, (p.AckFrame, p.NakFrame)) and f.ref == ref]
+            return [
+                type(f).__name__ + (f" {f.reason}" if isinstance(f, p.NakFrame) else "")
+                for f in got
+                if isinstance(f, (p.AckFrame, p.NakFrame)) and f.ref == ref
+            ]
 
         try:
             pump(0.3)
             port.write(p.HelloFrame(100).encode())
             pump(0.2)
             t0 = time.monotonic()
-            inf = p.InfFrame(101, 1, 0, 150).encode()   # actuator 1.0: 150 ms of inflation
-            vnt = p.VntFrame(103, 2, 1, 120).encode()   # actuator 2.1: 120 ms of venting
+            inf = p.InfFrame(101, 1, 0, 150).encode()  # actuator 1.0: 150 ms of inflation
+            vnt = p.VntFrame(103, 2, 1, 120).encode()  # actuator 2.1: 120 ms of venting
             late = p.InfFrame(102, 1, 2, 150).encode()  # sent after 103: older, never executed
             corrupt = [_flip_bit(line, k) for line in (inf, vnt) for k in range(0, 8 * (len(line) - 1), 3)]
             corrupt = [c for c in corrupt if c != inf and c != vnt]
@@ -255,11 +283,11 @@ def test_f06_flipped_bits_duplicates_and_reordering_reach_the_valves_once(peter=
                 port.write(c)
             port.write(inf)
             port.write(inf)  # duplicated
-            for c in corrupt[len(corrupt) // 2:]:
+            for c in corrupt[len(corrupt) // 2 :]:
                 port.write(c)
             port.write(vnt)
             port.write(late)  # reordered: an older seq after newer ones
-            port.write(vnt)   # duplicated after the reordered one
+            port.write(vnt)  # duplicated after the reordered one
             for k in range(5):  # heartbeats (newer seqs) keep the watchdog fed meanwhile
                 pump(0.1)
                 port.write(p.HbFrame(104 + k).encode())
@@ -268,9 +296,12 @@ def test_f06_flipped_bits_duplicates_and_reordering_reach_the_valves_once(peter=
             port.close()
     opened = [(e.actuator, e.state) for e in events if e.state != Valve.CLOSED]
     closed = [e.actuator for e in events if e.state == Valve.CLOSED]
-    figure("6 corrupt/duplicate/reordered", f"{len(corrupt)} bit-flipped copies, 2 duplicates, 1 reordered: "
-           f"valve openings {[(a, v.name) for a, v in opened]}; answers to 101 {answers(101)}, to 103 {answers(103)}, "
-           f"to the reordered 102 {answers(102)}")
+    figure(
+        "6 corrupt/duplicate/reordered",
+        f"{len(corrupt)} bit-flipped copies, 2 duplicates, 1 reordered: "
+        f"valve openings {[(a, v.name) for a, v in opened]}; answers to 101 {answers(101)}, to 103 {answers(103)}, "
+        f"to the reordered 102 {answers(102)}",
+    )
     assert opened == [(0, Valve.INFLATE), (4, Valve.VENT)]  # each pulse once, nothing else
     assert sorted(closed) == [0, 4]
     assert answers(101) == ["AckFrame", "AckFrame"]  # the duplicate answered again

@@ -13,9 +13,9 @@ import select
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 from softtwin import protocol as p
 
@@ -29,7 +29,7 @@ class Pty:
     path: str
 
     @classmethod
-    def open(cls) -> "Pty":
+    def open(cls) -> Pty:
         master, slave = os.openpty()
         tty.setraw(slave)
         os.set_blocking(master, False)
@@ -64,7 +64,7 @@ class _PeerThread:
         self._thread = threading.Thread(target=self._loop, daemon=True, name="fake-peer")
         self.unplugged = False
 
-    def start(self) -> "_PeerThread":
+    def start(self) -> _PeerThread:
         self._thread.start()
         return self
 
@@ -140,10 +140,18 @@ class FakeFirmware(_PeerThread):
         answer, "REBOOT" to reboot instead of answering.
     """
 
-    def __init__(self, pty: Pty, *, boot_delay_s: float | None = 0.05, rate_hz: float = 20.0,
-                 tof_every: int = 3, t0_ms: int = 5000, proto: int = 1,
-                 limits: p.RobotLimits | None = None,
-                 on_command: Callable[[p.Frame], str | None] | None = None) -> None:
+    def __init__(
+        self,
+        pty: Pty,
+        *,
+        boot_delay_s: float | None = 0.05,
+        rate_hz: float = 20.0,
+        tof_every: int = 3,
+        t0_ms: int = 5000,
+        proto: int = 1,
+        limits: p.RobotLimits | None = None,
+        on_command: Callable[[p.Frame], str | None] | None = None,
+    ) -> None:
         super().__init__(pty)
         self.limits = limits or p.RobotLimits()
         self.proto = proto
@@ -152,7 +160,7 @@ class FakeFirmware(_PeerThread):
         self.t0_ms = t0_ms
         self.on_command = on_command
         self.silent = False
-        self.seq_skip = 0           # add this to the next frame's seq (a gap), once
+        self.seq_skip = 0  # add this to the next frame's seq (a gap), once
         self.started = time.monotonic()
         self.boot_at = None if boot_delay_s is None else self.started + boot_delay_s
         self.boot_sent: list[float] = []
@@ -191,13 +199,13 @@ class FakeFirmware(_PeerThread):
         self._ticks += 1
         t = self.t_ms(now)
         nact = self.limits.total_actuators
-        self.send(lambda s: p.StaFrame(s, t, int(self.gate.latched), "-" * nact,
-                                       (0,) * nact, self.gate.rx_bad).encode())
+        self.send(
+            lambda s: p.StaFrame(s, t, int(self.gate.latched), "-" * nact, (0,) * nact, self.gate.rx_bad).encode()
+        )
         for m in range(1, self.limits.modules + 1):
             self.send(lambda s: p.ImuFrame(s, t, m, 150 * m, -75 * m, 3, 0).encode())
             if self._ticks % self.tof_every == 0:
-                self.send(lambda s: p.TofFrame(s, max(0, t - 20) % p.T_MS_MOD, m, 40 + m,
-                                               0).encode())
+                self.send(lambda s: p.TofFrame(s, max(0, t - 20) % p.T_MS_MOD, m, 40 + m, 0).encode())
 
     def handle_line(self, line: bytes, now: float) -> None:
         if self.silent:
@@ -217,9 +225,19 @@ class FakeFirmware(_PeerThread):
         answer = self.gate.handle(frame)
         if answer.kind == "VER":
             lim = self.limits
-            self.send(lambda s: p.VerFrame(s, frame.seq, self.proto, "1.0.0", lim.modules,
-                                           lim.actuators, lim.pulse_max_ms, lim.fill_max_ms,
-                                           lim.watchdog_ms).encode())
+            self.send(
+                lambda s: p.VerFrame(
+                    s,
+                    frame.seq,
+                    self.proto,
+                    "1.0.0",
+                    lim.modules,
+                    lim.actuators,
+                    lim.pulse_max_ms,
+                    lim.fill_max_ms,
+                    lim.watchdog_ms,
+                ).encode()
+            )
         elif answer.kind == "ACK":
             self.send(lambda s: p.AckFrame(s, frame.seq).encode())
         elif answer.kind == "NAK":

@@ -6,12 +6,12 @@ import math
 import time
 
 import pytest
+from fake_firmware import FakeLegacyBoard, Pty
 
 from softtwin import link as L
 from softtwin import protocol as p
 from softtwin.legacy import LegacyLink
 from softtwin.protocol import VENT_RATIO
-from fake_firmware import FakeLegacyBoard, Pty
 
 FAST = dict(boot_s=0.15, poll_hz=25, silence_timeout_s=0.4, reconnect_delay_s=0.05)
 
@@ -81,6 +81,7 @@ def test_legacy_commands_use_valves_0_to_5_and_are_unconfirmed(board, legacy):
     assert "no acknowledgement" in r.detail
     assert legacy.vent(2, 1, 0.7).ok
     assert legacy.inflate(1, 0, 0.05).ok
+
     def commands():  # the legacy polls ("M") come in between
         return [ln.strip() for ln in board.lines() if ln.strip() != b"M"]
 
@@ -94,11 +95,11 @@ def test_legacy_vent_shorter_than_3_5_times_the_fill_is_refused(board, legacy):
     short = legacy.vent(1, 2, 0.5)
     assert (short.ok, short.reason) == (False, p.RANGE)
     assert "vent at least 700 ms" in short.detail
-    assert legacy.vent(1, 1, 0.1).ok            # another actuator: never filled
+    assert legacy.vent(1, 1, 0.1).ok  # another actuator: never filled
     assert legacy.vent(1, 2, 0.2 * VENT_RATIO).ok
-    assert legacy.vent(1, 2, 0.1).ok            # matched: free again
+    assert legacy.vent(1, 2, 0.1).ok  # matched: free again
     assert legacy.inflate(1, 2, 1.0).ok
-    capped = legacy.vent(1, 2, 2.0)             # 3.5 s would exceed pulse_max: capped
+    capped = legacy.vent(1, 2, 2.0)  # 3.5 s would exceed pulse_max: capped
     assert capped.ok
     time.sleep(0.05)
     assert b"e,2,500" not in [ln.strip() for ln in board.lines()]
@@ -106,8 +107,7 @@ def test_legacy_vent_shorter_than_3_5_times_the_fill_is_refused(board, legacy):
 
 def test_legacy_pulses_are_bounded_and_the_fill_limit_is_kept_on_the_host(board, legacy):
     assert legacy.open()
-    for bad in (legacy.inflate(1, 0, 0.0), legacy.inflate(1, 0, 2.5), legacy.inflate(3, 0, 1),
-                legacy.inflate(1, 3, 1)):
+    for bad in (legacy.inflate(1, 0, 0.0), legacy.inflate(1, 0, 2.5), legacy.inflate(3, 0, 1), legacy.inflate(1, 3, 1)):
         assert (bad.ok, bad.reason) == (False, p.RANGE)
     assert all(legacy.inflate(1, 0, 2.0).ok for _ in range(3))
     over = legacy.inflate(1, 0, 0.001)

@@ -5,13 +5,14 @@ from __future__ import annotations
 import time
 
 import pytest
+from fake_firmware import FakeFirmware, Pty
 
 from softtwin import link as L
 from softtwin import protocol as p
-from fake_firmware import FakeFirmware, Pty
 
-FAST = dict(boot_timeout_s=0.2, handshake_timeout_s=0.2, command_timeout_s=0.3,
-            silence_timeout_s=0.4, reconnect_delay_s=0.05)
+FAST = dict(
+    boot_timeout_s=0.2, handshake_timeout_s=0.2, command_timeout_s=0.3, silence_timeout_s=0.4, reconnect_delay_s=0.05
+)
 
 
 def test_time_unwrapper_unwraps_the_u32_clock_and_tolerates_reordering():
@@ -19,7 +20,7 @@ def test_time_unwrapper_unwraps_the_u32_clock_and_tolerates_reordering():
     top = p.T_MS_MOD
     assert u.unwrap_s(top - 10) == pytest.approx((top - 10) / 1000)
     assert u.unwrap_s(5) == pytest.approx((top + 5) / 1000)
-    assert u.unwrap_s(top - 20) == pytest.approx((top - 20) / 1000)   # late, not a wrap
+    assert u.unwrap_s(top - 20) == pytest.approx((top - 20) / 1000)  # late, not a wrap
     assert u.unwrap_s(30) == pytest.approx((top + 30) / 1000)
     u.reset()
     assert u.unwrap_s(7) == pytest.approx(0.007)
@@ -35,11 +36,14 @@ def test_telemetry_queue_drops_the_oldest_and_counts():
         L.TelemetryQueue(0)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"boot_timeout_s": -1}, "boot_timeout_s = -1"),
-    ({"heartbeat_period_s": float("nan")}, "heartbeat_period_s"),
-    ({"handshake_attempts": 0}, "handshake_attempts 0"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"boot_timeout_s": -1}, "boot_timeout_s = -1"),
+        ({"heartbeat_period_s": float("nan")}, "heartbeat_period_s"),
+        ({"handshake_attempts": 0}, "handshake_attempts 0"),
+    ],
+)
 def test_serial_link_refuses_bad_arguments_with_their_name(kwargs, match):
     with pytest.raises(ValueError, match=match):
         L.SerialLink("loop://", **kwargs)
@@ -80,8 +84,7 @@ def test_a_failing_callback_and_a_full_queue_do_not_stop_the_link():
 
 
 def test_context_manager_raises_when_no_firmware_answers():
-    link = L.SerialLink("loop://", boot_timeout_s=0.02, handshake_timeout_s=0.05,
-                        handshake_attempts=1, reconnect=False)
+    link = L.SerialLink("loop://", boot_timeout_s=0.02, handshake_timeout_s=0.05, handshake_attempts=1, reconnect=False)
     with pytest.raises(L.LinkError, match="no VER answer"):
         with link:
             pass

@@ -7,13 +7,19 @@ import threading
 import time
 
 import pytest
+from fake_firmware import FakeFirmware, Pty, point_symlink
 
 from softtwin import link as L
 from softtwin import protocol as p
-from fake_firmware import FakeFirmware, Pty, point_symlink
 
-FAST = dict(boot_timeout_s=0.3, handshake_timeout_s=0.2, handshake_attempts=3,
-            command_timeout_s=0.3, silence_timeout_s=0.4, reconnect_delay_s=0.05)
+FAST = dict(
+    boot_timeout_s=0.3,
+    handshake_timeout_s=0.2,
+    handshake_attempts=3,
+    command_timeout_s=0.3,
+    silence_timeout_s=0.4,
+    reconnect_delay_s=0.05,
+)
 
 
 def wait_for(cond, timeout_s: float = 2.0, step_s: float = 0.01) -> bool:
@@ -83,12 +89,16 @@ def test_link_refuses_firmware_of_another_protocol_version(make):
 
 def test_link_delivers_telemetry_in_si_units_across_the_clock_wrap(make):
     got: list = []
-    fake, link = make(t0_ms=p.T_MS_MOD - 150, rate_hz=50,
-                      link_kwargs={"on_telemetry": got.append})
+    fake, link = make(t0_ms=p.T_MS_MOD - 150, rate_hz=50, link_kwargs={"on_telemetry": got.append})
     assert link.open()
     wrap_s = p.T_MS_MOD / 1000.0
-    assert wait_for(lambda: sum(isinstance(s, L.TofSample) for s in got) >= 4 and any(
-        isinstance(s, L.StatusSample) and s.t_s > wrap_s + 0.1 for s in got), 3.0)
+    assert wait_for(
+        lambda: (
+            sum(isinstance(s, L.TofSample) for s in got) >= 4
+            and any(isinstance(s, L.StatusSample) and s.t_s > wrap_s + 0.1 for s in got)
+        ),
+        3.0,
+    )
     tof = [s for s in got if isinstance(s, L.TofSample)]
     imu = [s for s in got if isinstance(s, L.ImuSample)]
     sta = [s for s in got if isinstance(s, L.StatusSample)]
@@ -123,8 +133,14 @@ def test_link_commands_are_acknowledged_or_refused_with_reasons(make):
     assert (refused.ok, refused.reason, refused.confirmed) == (False, "FAULT", True)
     assert link.reset_faults().ok and link.inflate(1, 1, 0.2).ok
     sent = len(fake.received)
-    for bad in (link.inflate(3, 0, 0.5), link.inflate(1, 3, 0.5), link.vent(1, 0, 2.5),
-                link.inflate(1, 0, 0.0), link.set_rate(0), link.set_rate(101)):
+    for bad in (
+        link.inflate(3, 0, 0.5),
+        link.inflate(1, 3, 0.5),
+        link.vent(1, 0, 2.5),
+        link.inflate(1, 0, 0.0),
+        link.set_rate(0),
+        link.set_rate(101),
+    ):
         assert (bad.ok, bad.reason, bad.seq) == (False, "RANGE", None)
     assert "module 3 outside 1..2" in link.inflate(3, 0, 0.5).detail
     time.sleep(0.05)
@@ -138,16 +154,25 @@ def test_link_commands_are_acknowledged_or_refused_with_reasons(make):
 def test_link_survives_garbage_between_frames(make):
     fake, link = make(rate_hz=50)
     assert link.open()
-    junk = [b"garbage\n", b"\x00\x00\x00\n", b"\xff\xfe\xc3\x28 not utf-8\n", b"A" * 4096 + b"\n",
-            b"\x00" * 4096 + b"\n", b"STA 1 2 3", b"*1234\n", p.seal("TOF 9 1 1 1 1")[:-3] + b"\n",
-            p.seal("XYZ 1 2"), b"\r\n", b"TOF 1 2 1 40 0*0000\n"]
+    junk = [
+        b"garbage\n",
+        b"\x00\x00\x00\n",
+        b"\xff\xfe\xc3\x28 not utf-8\n",
+        b"A" * 4096 + b"\n",
+        b"\x00" * 4096 + b"\n",
+        b"STA 1 2 3",
+        b"*1234\n",
+        p.seal("TOF 9 1 1 1 1")[:-3] + b"\n",
+        p.seal("XYZ 1 2"),
+        b"\r\n",
+        b"TOF 1 2 1 40 0*0000\n",
+    ]
     for j in junk:
         fake.write(j)
         time.sleep(0.005)
     assert link.inflate(1, 2, 0.1).ok
     t = time.monotonic()
-    assert wait_for(lambda: any(isinstance(s, L.TofSample) and s.host_t_s > t
-                                for s in link.telemetry.drain()), 2.0)
+    assert wait_for(lambda: any(isinstance(s, L.TofSample) and s.host_t_s > t for s in link.telemetry.drain()), 2.0)
     c = link.counters
     assert link.state == L.READY and c.reconnects == 0
     assert c.frames_corrupt >= 9 and c.frames_invalid >= 1
@@ -211,7 +236,7 @@ def test_unplugged_port_is_lost_then_reconnected_through_a_repointed_symlink(tmp
         fake1.unplug()
         assert link.wait_state(L.LOST, 1.0)
         assert link.inflate(1, 0, 0.1).reason == L.REASON_NOT_READY
-        time.sleep(0.2)                           # it retries while the port is gone
+        time.sleep(0.2)  # it retries while the port is gone
         point_symlink(port, second.path)
         fake2 = FakeFirmware(second).start()
         try:
@@ -250,8 +275,11 @@ def test_close_sends_close_and_joins_the_threads(make):
     link.close()
     assert fake.lines("CLOSE"), "CLOSE was not sent"
     assert link.state == L.CLOSED
-    assert not [t for t in threading.enumerate() if t.name.startswith(("link-io", "link-hb"))
-                and t.is_alive() and pty_path_in(t.name, link.port_url)]
+    assert not [
+        t
+        for t in threading.enumerate()
+        if t.name.startswith(("link-io", "link-hb")) and t.is_alive() and pty_path_in(t.name, link.port_url)
+    ]
     assert link.inflate(1, 0, 0.1).reason == L.REASON_CLOSED
     link.close()  # idempotent
     with pytest.raises(L.LinkError, match="closed"):
@@ -266,8 +294,10 @@ def test_concurrent_commands_all_get_their_own_answer(make):
     fake, link = make()
     assert link.open()
     results: list = []
-    threads = [threading.Thread(target=lambda i=i: results.append(
-        link.inflate(1 + i % 2, i % 3, 0.01 * (i + 1)))) for i in range(12)]
+    threads = [
+        threading.Thread(target=lambda i=i: results.append(link.inflate(1 + i % 2, i % 3, 0.01 * (i + 1))))
+        for i in range(12)
+    ]
     for t in threads:
         t.start()
     for t in threads:
@@ -277,8 +307,7 @@ def test_concurrent_commands_all_get_their_own_answer(make):
 
 
 def test_loop_url_opens_but_an_echo_is_no_firmware():
-    link = L.SerialLink("loop://", **{**FAST, "boot_timeout_s": 0.05, "handshake_attempts": 1,
-                                       "reconnect": False})
+    link = L.SerialLink("loop://", **{**FAST, "boot_timeout_s": 0.05, "handshake_attempts": 1, "reconnect": False})
     try:
         assert not link.open(wait_s=0.5)
         assert link.counters.frames_invalid >= 1  # its own HELLO came back

@@ -1,4 +1,5 @@
-"""The actuator model (softtwin.model.actuator): exponential fills and vents that compose, creep, set, dead time, bursts."""
+"""The actuator model (softtwin.model.actuator): exponential fills and vents that compose, creep,
+set, dead time, bursts."""
 
 from __future__ import annotations
 
@@ -10,7 +11,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from softtwin.model.actuator import ActuatorParams, Plant, PlantState, Valve, linear_model_mm, pulse_for_elongation, replay
+from softtwin.model.actuator import (
+    ActuatorParams,
+    Plant,
+    PlantState,
+    Valve,
+    linear_model_mm,
+    pulse_for_elongation,
+    replay,
+)
 
 I, C, V = int(Valve.INFLATE), int(Valve.CLOSED), int(Valve.VENT)
 # the bare pneumatics: no creep, no set, no dead time

@@ -56,8 +56,15 @@ def test_each_of_the_four_branches_of_shepperds_method(pivot):
     q[:, pivot] = rng.choice([-1.0, 1.0], size=100) * rng.uniform(0.6, 1.0, size=100)
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     R = matrix_from_quaternion(q)
-    diag = np.stack([1 + R[:, 0, 0] - R[:, 1, 1] - R[:, 2, 2], 1 - R[:, 0, 0] + R[:, 1, 1] - R[:, 2, 2],
-                     1 - R[:, 0, 0] - R[:, 1, 1] + R[:, 2, 2], 1 + R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]], -1)
+    diag = np.stack(
+        [
+            1 + R[:, 0, 0] - R[:, 1, 1] - R[:, 2, 2],
+            1 - R[:, 0, 0] + R[:, 1, 1] - R[:, 2, 2],
+            1 - R[:, 0, 0] - R[:, 1, 1] + R[:, 2, 2],
+            1 + R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2],
+        ],
+        -1,
+    )
     assert np.all(np.argmax(diag, axis=-1) == pivot)  # this branch is the one taken
     got = quaternion_from_matrix(R)
     assert np.allclose(got, canonical(q), atol=1e-12)
@@ -119,8 +126,8 @@ def test_nan_in_gives_nan_out_without_warnings():
 
 
 def test_the_foxglove_dict_adapter_is_the_same_quaternion():
-    from softtwin.viz.foxglove import quaternion as as_dict
     from softtwin.viz.foxglove import quaternion
+    from softtwin.viz.foxglove import quaternion as as_dict
 
     R = random_rotations(5, seed=9)
     for Ri, qi in zip(R, quaternion_from_matrix(R)):

@@ -19,26 +19,32 @@ def test_encode_builds_the_full_line_with_crc_and_lf():
     assert p.encode("HELLO", 0) == p.seal("HELLO 0")
 
 
-@pytest.mark.parametrize("args, match", [
-    (("inf", 1), "verb 'inf'"),
-    (("INFLATE", 1), "verb 'INFLATE'"),
-    (("HB", -1), "seq -1 of HB"),
-    (("HB", 65536), "seq 65536"),
-    (("INF", 1, "a b"), r"field 0 of INF \('a b'\)"),
-    (("INF", 1, 1, "x*"), "field 1 of INF"),
-    (("INF", 1, ""), "field 0 of INF"),
-    (("INF", 1, True), "bool"),
-    (("XY", 1, "a" * 160, "b" * 100), "more than 255"),
-    (("XY", 1, "a" * 161), "field 0 of XY"),
-])
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (("inf", 1), "verb 'inf'"),
+        (("INFLATE", 1), "verb 'INFLATE'"),
+        (("HB", -1), "seq -1 of HB"),
+        (("HB", 65536), "seq 65536"),
+        (("INF", 1, "a b"), r"field 0 of INF \('a b'\)"),
+        (("INF", 1, 1, "x*"), "field 1 of INF"),
+        (("INF", 1, ""), "field 0 of INF"),
+        (("INF", 1, True), "bool"),
+        (("XY", 1, "a" * 160, "b" * 100), "more than 255"),
+        (("XY", 1, "a" * 161), "field 0 of XY"),
+    ],
+)
 def test_encode_refuses_what_the_grammar_forbids(args, match):
     with pytest.raises(ValueError, match=match):
         p.encode(*args)
 
 
 def test_frame_error_names_reason_detail_and_line():
-    with pytest.raises(p.FrameError, match=r"^BAD_CHECKSUM: checksum 0000, body gives .* "
-                                           r"in line b'HB 1\*0000\\n'") as err:
+    with pytest.raises(
+        p.FrameError,
+        match=r"^BAD_CHECKSUM: checksum 0000, body gives .* "
+        r"in line b'HB 1\*0000\\n'",
+    ) as err:
         p.parse_line(b"HB 1*0000\n")
     assert err.value.reason == p.BAD_CHECKSUM
     again = pickle.loads(pickle.dumps(err.value))
@@ -117,10 +123,8 @@ def test_decode_command_refuses_with_reason_and_detail():
     r = p.decode_command(p.parse_line(p.encode("INF", 4, 1, 3, 500)))
     assert r.reason == p.RANGE and "actuator 3 outside 0..2 of module 1" in r.detail
     three = p.RobotLimits(3, (3, 4, 3), 1500, 5000, 250)
-    assert isinstance(p.decode_command(p.parse_line(p.encode("INF", 4, 2, 3, 1500)), three),
-                      p.InfFrame)
-    assert p.decode_command(p.parse_line(p.encode("VNT", 4, 2, 3, 1501)), three).reason == \
-        p.RANGE
+    assert isinstance(p.decode_command(p.parse_line(p.encode("INF", 4, 2, 3, 1500)), three), p.InfFrame)
+    assert p.decode_command(p.parse_line(p.encode("VNT", 4, 2, 3, 1501)), three).reason == p.RANGE
 
 
 def test_decode_frame_types_both_directions():
@@ -168,8 +172,7 @@ def test_seq_window_classifies_new_duplicate_and_stale():
     w = p.SeqWindow()
     assert w.classify(5) == p.STALE  # no HELLO yet
     w.reset(65535)
-    assert [w.classify(s) for s in (65535, 0, 32766, 32767, 40000)] == \
-        [p.DUPLICATE, p.NEW, p.NEW, p.STALE, p.STALE]
+    assert [w.classify(s) for s in (65535, 0, 32766, 32767, 40000)] == [p.DUPLICATE, p.NEW, p.NEW, p.STALE, p.STALE]
     w.accept(0)
     assert w.classify(32767) == p.NEW and w.classify(32768) == p.STALE
     assert p.seq_next(65535) == 0 and p.seq_delta(1, 65535) == 2

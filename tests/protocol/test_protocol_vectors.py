@@ -7,9 +7,9 @@ import sys
 from collections import defaultdict
 
 import pytest
+from protocol_helpers import VECTORS_PATH, crc16_bitwise, load_vectors
 
 from softtwin import protocol as p
-from protocol_helpers import VECTORS_PATH, crc16_bitwise, load_vectors
 
 V = load_vectors()
 
@@ -44,8 +44,13 @@ def test_vectors_file_is_flat_strings_ints_and_booleans():
 def test_vectors_robot_is_peter_defaults():
     r = V["robot"]
     lim = p.RobotLimits()
-    assert (r["modules"], r["actuators"], r["pulse_max_ms"], r["fill_max_ms"], r["watchdog_ms"]) \
-        == (lim.modules, "3,3", lim.pulse_max_ms, lim.fill_max_ms, lim.watchdog_ms)
+    assert (r["modules"], r["actuators"], r["pulse_max_ms"], r["fill_max_ms"], r["watchdog_ms"]) == (
+        lim.modules,
+        "3,3",
+        lim.pulse_max_ms,
+        lim.fill_max_ms,
+        lim.watchdog_ms,
+    )
     assert (r["rate_min_hz"], r["rate_max_hz"]) == (p.RATE_MIN_HZ, p.RATE_MAX_HZ)
 
 
@@ -101,7 +106,7 @@ def test_session_vector(steps):
 @pytest.mark.parametrize("v", V["streams"], ids=_ids("streams"))
 def test_stream_vector_whole_and_byte_by_byte(v):
     data = _bytes(v, "stream")
-    for chunks in ([data], [data[i:i + 1] for i in range(len(data))]):
+    for chunks in ([data], [data[i : i + 1] for i in range(len(data))]):
         asm = p.LineAssembler()
         verbs, dropped = [], 0
         for chunk in chunks:
@@ -111,8 +116,7 @@ def test_stream_vector_whole_and_byte_by_byte(v):
                 except p.FrameError:
                     dropped += 1
             assert asm.pending < p.MAX_LINE
-        assert (len(verbs), dropped + asm.oversized, ",".join(verbs)) == \
-            (v["valid"], v["dropped"], v["verbs"])
+        assert (len(verbs), dropped + asm.oversized, ",".join(verbs)) == (v["valid"], v["dropped"], v["verbs"])
 
 
 @pytest.mark.parametrize("v", V["telemetry"], ids=_ids("telemetry"))

@@ -49,8 +49,7 @@ class Listener:
         self.ex = SingleThreadedExecutor(context=ctx)
         self.ex.add_node(self.node)
         self.got: dict[str, list] = {k: [] for k in ("joints", "tf", "tip", "tof", "imu", "markers", "status")}
-        tf_qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                            durability=DurabilityPolicy.VOLATILE)
+        tf_qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
         sub = self.node.create_subscription
         sub(JointState, f"/{ns}/joint_states", self._keep("joints"), 50)
         sub(TFMessage, "/tf", self._keep("tf"), tf_qos)
@@ -63,6 +62,7 @@ class Listener:
     def _keep(self, key):
         def cb(msg):
             self.got[key].append((time.monotonic(), msg))
+
         return cb
 
     def spin_until(self, cond, timeout_s: float) -> bool:
@@ -87,13 +87,12 @@ class Listener:
         self.ex.remove_node(self.node)
         self.node.destroy_node()
 
-    def wait_first(self, bridge, timeout_s: float = 40.0) -> "Listener":
+    def wait_first(self, bridge, timeout_s: float = 40.0) -> Listener:
         """Spin until joint states, TF and the tip pose have arrived (fail with the bridge's output)."""
         ok = self.spin_until(lambda: all(self.got[k] for k in ("joints", "tf", "tip")), timeout_s)
         if not ok:
             self.close()
-            pytest.fail(f"no joint states / TF / tip pose from the bridge within {timeout_s:g} s:\n"
-                        f"{bridge.output}")
+            pytest.fail(f"no joint states / TF / tip pose from the bridge within {timeout_s:g} s:\n{bridge.output}")
         return self
 
     def tip(self):
@@ -113,8 +112,14 @@ class Bridge:
         env = dict(os.environ, **ROS_ENV)
         env.pop("ROS_STATIC_PEERS", None)
         env["PYTHONUNBUFFERED"] = "1"
-        self.proc = subprocess.Popen([sys.executable, "-m", self.module, *argv], cwd=REPO, env=env,
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", self.module, *argv],
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         self.lines: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -171,8 +176,10 @@ def ros_context():
     try:
         import tf2_msgs.msg  # noqa: F401
     except ImportError:
-        pytest.fail("tf2_msgs is not installed: run `python -m softtwin.ros2.msgbuild` "
-                    "(make setup does it after installing the ros2 extra)")
+        pytest.fail(
+            "tf2_msgs is not installed: run `python -m softtwin.ros2.msgbuild` "
+            "(make setup does it after installing the ros2 extra)"
+        )
     import rclpy
 
     os.environ.update(ROS_ENV)  # before rclpy.init: read by the middleware then
@@ -187,8 +194,21 @@ def ros_context():
 def bridge(ros_context):
     """The bridge on the twin, namespace ``t<pid>`` (so no other run's robot is seen)."""
     ns = f"t{os.getpid()}"
-    b = Bridge("--sim", "--namespace", ns, "--rate-hz", "30", "--log-level", "WARNING",
-               "--parent-frame", f"{ns}_map", "--base-xyz-m", "0.5", "0", "0")
+    b = Bridge(
+        "--sim",
+        "--namespace",
+        ns,
+        "--rate-hz",
+        "30",
+        "--log-level",
+        "WARNING",
+        "--parent-frame",
+        f"{ns}_map",
+        "--base-xyz-m",
+        "0.5",
+        "0",
+        "0",
+    )
     b.ns = ns
     yield b
     b.stop()

@@ -12,8 +12,12 @@ import json
 import numpy as np
 import pytest
 
-pytest.importorskip("rclpy", exc_type=ImportError, reason="rclpy is not importable: the ros2 extra is not installed "
-                    "(pip install -e '.[ros2]' && python -m softtwin.ros2.msgbuild)")
+pytest.importorskip(
+    "rclpy",
+    exc_type=ImportError,
+    reason="rclpy is not importable: the ros2 extra is not installed "
+    "(pip install -e '.[ros2]' && python -m softtwin.ros2.msgbuild)",
+)
 
 from ros_helpers import MIN_RATE_HZ, Listener, bridge, ros_context  # noqa: E402,F401 (fixtures)
 

@@ -61,9 +61,19 @@ def test_frames_cover_platforms_tip_and_tofs_with_the_pose_values(robot, bent_po
 
 
 def test_frames_leave_out_what_is_not_observable_yet(robot, bent_pose):
-    nan_pose = kin.Pose(*(np.full_like(np.asarray(a, float), np.nan) for a in (
-        bent_pose.p_lower, bent_pose.R_lower, bent_pose.p_upper, bent_pose.R_upper,
-        bent_pose.p_tip, bent_pose.lengths)))
+    nan_pose = kin.Pose(
+        *(
+            np.full_like(np.asarray(a, float), np.nan)
+            for a in (
+                bent_pose.p_lower,
+                bent_pose.R_lower,
+                bent_pose.p_upper,
+                bent_pose.R_upper,
+                bent_pose.p_tip,
+                bent_pose.lengths,
+            )
+        )
+    )
     assert cv.frame_transforms(nan_pose, cv.FrameNames("peter")) == []
     assert scene_geometry(kin.Geometry.of(robot), nan_pose) is None
 
@@ -72,10 +82,17 @@ def test_joint_names_count_modules_from_one_and_actuators_from_zero(robot):
     assert cv.joint_names(robot) == ["m1_a0", "m1_a1", "m1_a2", "m2_a0", "m2_a1", "m2_a2"]
 
 
-@pytest.mark.parametrize("frame, platform", [
-    ("peter/platform_1", 1), ("/peter/platform_2", 2), ("platform_2", 2),
-    ("peter/tip", None), ("tip", None), ("", None),
-])
+@pytest.mark.parametrize(
+    "frame, platform",
+    [
+        ("peter/platform_1", 1),
+        ("/peter/platform_2", 2),
+        ("platform_2", 2),
+        ("peter/tip", None),
+        ("tip", None),
+        ("", None),
+    ],
+)
 def test_a_target_frame_names_the_platform_to_move(frame, platform):
     assert cv.parse_target_frame(frame, cv.FrameNames("peter"), 2) == platform
 
@@ -86,8 +103,10 @@ def test_a_target_frame_of_no_platform_is_refused(frame):
         cv.parse_target_frame(frame, cv.FrameNames("peter"), 2)
 
 
-@pytest.mark.parametrize("name, ns", [("PETER", "peter"), ("PETER 2", "peter_2"), ("/lab/Peter-9/", "lab/peter_9"),
-                                      ("9 modules", "r9_modules")])
+@pytest.mark.parametrize(
+    "name, ns",
+    [("PETER", "peter"), ("PETER 2", "peter_2"), ("/lab/Peter-9/", "lab/peter_9"), ("9 modules", "r9_modules")],
+)
 def test_namespaces_are_valid_ros_names(name, ns):
     assert cv.sanitize_namespace(name) == ns
 
@@ -99,12 +118,15 @@ def test_a_pose_rebuilt_from_a_state_message_keeps_positions_and_normals(robot, 
     assert np.allclose(pose.p_lower, bent_pose.p_lower, atol=1e-9)
 
 
-@pytest.mark.parametrize("url, token, expected", [
-    ("http://127.0.0.1:8080/?token=abc", None, ("ws://127.0.0.1:8080/ws", "abc")),
-    ("https://robot.local:8443/?token=abc", "xyz", ("wss://robot.local:8443/ws", "xyz")),
-    ("ws://10.0.0.2:8080/ws", "t", ("ws://10.0.0.2:8080/ws", "t")),
-    ("127.0.0.1:8080", "t", ("ws://127.0.0.1:8080/ws", "t")),
-])
+@pytest.mark.parametrize(
+    "url, token, expected",
+    [
+        ("http://127.0.0.1:8080/?token=abc", None, ("ws://127.0.0.1:8080/ws", "abc")),
+        ("https://robot.local:8443/?token=abc", "xyz", ("wss://robot.local:8443/ws", "xyz")),
+        ("ws://10.0.0.2:8080/ws", "t", ("ws://10.0.0.2:8080/ws", "t")),
+        ("127.0.0.1:8080", "t", ("ws://127.0.0.1:8080/ws", "t")),
+    ],
+)
 def test_the_server_url_printed_by_serve_is_understood(url, token, expected):
     assert parse_server_url(url, token) == expected
 

@@ -89,6 +89,7 @@ def test_a_blocked_loop_closes_the_valves_from_the_watchdog(source, monkeypatch)
 
     monkeypatch.setattr(source, "_step", stuck)
     assert _wait(lambda: blocked["done"], 1)
-    assert _wait(lambda: source.snapshot().valves == "------" and source.snapshot().mode == "stopped", 2), \
+    assert _wait(lambda: source.snapshot().valves == "------" and source.snapshot().mode == "stopped", 2), (
         source.snapshot()
+    )
     assert "stalled" in source.snapshot().reason

@@ -12,10 +12,26 @@ import math
 import pytest
 
 from softtwin import protocol as p
-from softtwin.serial import (CLOSED, CONNECTING, LOST, READY, REASON_CLOSED, REASON_LINK_LOST,
-                             REASON_NOT_READY, REASON_TIMEOUT, BootSeen, Closed, CommandDone,
-                             Connecting, HostSession, ImuSample, Lost, Ready, StatusSample,
-                             TofSample)
+from softtwin.serial import (
+    CLOSED,
+    CONNECTING,
+    LOST,
+    READY,
+    REASON_CLOSED,
+    REASON_LINK_LOST,
+    REASON_NOT_READY,
+    REASON_TIMEOUT,
+    BootSeen,
+    Closed,
+    CommandDone,
+    Connecting,
+    HostSession,
+    ImuSample,
+    Lost,
+    Ready,
+    StatusSample,
+    TofSample,
+)
 
 
 # ----------------------------------------------------------------------------- firmware frames
@@ -77,45 +93,80 @@ def ready_session(**kw) -> HostSession:
 HANDSHAKES = {
     "a BOOT then the VER of its HELLO make the session ready": dict(
         steps=[("rx", 0.1, boot()), ("rx", 0.2, ver(0))],
-        state=READY, events=["BootSeen", "Ready"], sent=["HELLO"], reset_cause="POWER"),
+        state=READY,
+        events=["BootSeen", "Ready"],
+        sent=["HELLO"],
+        reset_cause="POWER",
+    ),
     "without a BOOT the HELLO waits for the boot time-out": dict(
         steps=[("tick", 1.999), ("tick", 2.0), ("rx", 2.1, ver(0))],
-        state=READY, events=["Ready"], sent=["HELLO"], reset_cause=None),
+        state=READY,
+        events=["Ready"],
+        sent=["HELLO"],
+        reset_cause=None,
+    ),
     "nothing is sent before the BOOT or the boot time-out": dict(
-        steps=[("tick", 0.5), ("rx", 0.6, tof(3)), ("tick", 1.9)],
-        state=CONNECTING, events=["TofSample"], sent=[]),
+        steps=[("tick", 0.5), ("rx", 0.6, tof(3)), ("tick", 1.9)], state=CONNECTING, events=["TofSample"], sent=[]
+    ),
     "a VER cut into single bytes is reassembled": dict(
         steps=[("rx", 0.1, boot())] + [("rx", 0.2, bytes([b])) for b in ver(0)],
-        state=READY, events=["BootSeen", "Ready"], sent=["HELLO"]),
+        state=READY,
+        events=["BootSeen", "Ready"],
+        sent=["HELLO"],
+    ),
     "garbage before, between and after the frames is dropped and counted": dict(
         steps=[("rx", 0.1, GARBAGE + boot() + GARBAGE), ("rx", 0.2, GARBAGE + ver(0) + GARBAGE)],
-        state=READY, events=["BootSeen", "Ready"], sent=["HELLO"], corrupt=12),
+        state=READY,
+        events=["BootSeen", "Ready"],
+        sent=["HELLO"],
+        corrupt=12,
+    ),
     "firmware of another protocol version is refused for good": dict(
         steps=[("rx", 0.1, boot()), ("rx", 0.2, ver(0, proto=2))],
-        state=LOST, events=["BootSeen", "Lost"], sent=["HELLO"], fatal=True,
-        error="speaks protocol 2, this host speaks 1"),
+        state=LOST,
+        events=["BootSeen", "Lost"],
+        sent=["HELLO"],
+        fatal=True,
+        error="speaks protocol 2, this host speaks 1",
+    ),
     "a watchdog shorter than two heartbeats is refused for good": dict(
         steps=[("rx", 0.1, boot()), ("rx", 0.2, ver(0, watchdog_ms=199))],
-        state=LOST, events=["BootSeen", "Lost"], sent=["HELLO"], fatal=True,
-        error="watchdog 199 ms is shorter than two heartbeat periods (0.1 s)"),
+        state=LOST,
+        events=["BootSeen", "Lost"],
+        sent=["HELLO"],
+        fatal=True,
+        error="watchdog 199 ms is shorter than two heartbeat periods (0.1 s)",
+    ),
     "a watchdog of two heartbeats is enough": dict(
         steps=[("rx", 0.1, boot()), ("rx", 0.2, ver(0, watchdog_ms=200))],
-        state=READY, events=["BootSeen", "Ready"], sent=["HELLO"]),
+        state=READY,
+        events=["BootSeen", "Ready"],
+        sent=["HELLO"],
+    ),
     "a VER answering another HELLO is ignored": dict(
-        steps=[("rx", 0.1, boot()), ("rx", 0.2, ver(7))],
-        state=CONNECTING, events=["BootSeen"], sent=["HELLO"]),
+        steps=[("rx", 0.1, boot()), ("rx", 0.2, ver(7))], state=CONNECTING, events=["BootSeen"], sent=["HELLO"]
+    ),
     "no VER: three HELLOs half a second apart, then lost": dict(
         steps=[("rx", 0.0, boot()), ("tick", 0.499), ("tick", 0.5), ("tick", 1.0), ("tick", 1.5)],
-        state=LOST, events=["BootSeen", "Lost"], sent=["HELLO"] * 3,
-        error="no VER answer to 3 HELLO"),
+        state=LOST,
+        events=["BootSeen", "Lost"],
+        sent=["HELLO"] * 3,
+        error="no VER answer to 3 HELLO",
+    ),
     "a BOOT during the handshake starts it again": dict(
-        steps=[("rx", 0.1, boot()), ("rx", 0.2, boot(0, "EXT")), ("rx", 0.3, ver(0)),
-               ("rx", 0.4, ver(1))],
-        state=READY, events=["BootSeen", "BootSeen", "Ready"], sent=["HELLO", "HELLO"],
-        reset_cause="EXT"),
+        steps=[("rx", 0.1, boot()), ("rx", 0.2, boot(0, "EXT")), ("rx", 0.3, ver(0)), ("rx", 0.4, ver(1))],
+        state=READY,
+        events=["BootSeen", "BootSeen", "Ready"],
+        sent=["HELLO", "HELLO"],
+        reset_cause="EXT",
+    ),
     "ACKs and NAKs during the handshake are late replies": dict(
         steps=[("rx", 0.1, boot() + ack(0) + nak(3, p.STALE))],
-        state=CONNECTING, events=["BootSeen"], sent=["HELLO"], late=2),
+        state=CONNECTING,
+        events=["BootSeen"],
+        sent=["HELLO"],
+        late=2,
+    ),
 }
 
 
@@ -132,8 +183,7 @@ def test_the_handshake_over_a_table_of_byte_streams(case):
     if s.state == READY:
         info = s.info
         assert info.reset_cause == case.get("reset_cause", info.reset_cause)
-        assert (info.modules, info.actuators, info.pulse_max_s, info.limits.modules) == (
-            2, (3, 3), 2.0, 2)
+        assert (info.modules, info.actuators, info.pulse_max_s, info.limits.modules) == (2, (3, 3), 2.0, 2)
     assert s.counters.frames_corrupt == case.get("corrupt", 0)
     assert s.counters.late_replies == case.get("late", 0)
 
@@ -155,35 +205,56 @@ def inf_sent_at_0_3(s: HostSession):
 
 SESSIONS = {
     "an ACK answers the command": dict(
-        steps=[("rx", 0.31, ack(1))],
-        result=(True, "", True), events=["CommandDone"], latency=0.01),
+        steps=[("rx", 0.31, ack(1))], result=(True, "", True), events=["CommandDone"], latency=0.01
+    ),
     "a NAK refuses it with the firmware's reason": dict(
         steps=[("rx", 0.32, nak(1, p.FAULT))],
-        result=(False, p.FAULT, True), events=["CommandDone"], latency=0.02,
-        detail="INF 1 refused: FAULT"),
+        result=(False, p.FAULT, True),
+        events=["CommandDone"],
+        latency=0.02,
+        detail="INF 1 refused: FAULT",
+    ),
     "an ACK for an unknown sequence number answers nothing": dict(
-        steps=[("rx", 0.31, ack(99)), ("rx", 0.32, ack(0))],
-        result=None, events=[], late=2),
+        steps=[("rx", 0.31, ack(99)), ("rx", 0.32, ack(0))], result=None, events=[], late=2
+    ),
     "no answer: it times out after command_timeout_s": dict(
         steps=[("tick", 0.799), ("tick", 0.8)],
-        result=(False, REASON_TIMEOUT, False), events=["CommandDone"], latency=0.5,
-        sent=["HB"], detail="no answer to INF 1 in 0.5 s"),
+        result=(False, REASON_TIMEOUT, False),
+        events=["CommandDone"],
+        latency=0.5,
+        sent=["HB"],
+        detail="no answer to INF 1 in 0.5 s",
+    ),
     "an ACK after the time-out is only counted": dict(
         steps=[("tick", 0.8), ("rx", 0.9, ack(1))],
-        result=(False, REASON_TIMEOUT, False), events=["CommandDone"], late=1, sent=["HB"]),
+        result=(False, REASON_TIMEOUT, False),
+        events=["CommandDone"],
+        late=1,
+        sent=["HB"],
+    ),
     "garbage around the ACK changes nothing": dict(
-        steps=[("rx", 0.31, GARBAGE + ack(1) + GARBAGE)],
-        result=(True, "", True), events=["CommandDone"], corrupt=6),
+        steps=[("rx", 0.31, GARBAGE + ack(1) + GARBAGE)], result=(True, "", True), events=["CommandDone"], corrupt=6
+    ),
     "a BOOT mid-session fails it, loses the link and handshakes again without resending": dict(
         steps=[("rx", 0.35, boot(0, "WDT")), ("rx", 0.4, ver(2)), ("tick", 0.5)],
-        result=(False, REASON_LINK_LOST, False), detail="board reset (WDT)",
+        result=(False, REASON_LINK_LOST, False),
+        detail="board reset (WDT)",
         events=["BootSeen", "CommandDone", "Lost", "Connecting", "Ready"],
-        sent=["HELLO", "HB"], lost=1, reconnects=1),
+        sent=["HELLO", "HB"],
+        lost=1,
+        reconnects=1,
+    ),
     "silence: lost after silence_timeout_s without a valid frame, the command with it": dict(
         steps=[("rx", 0.35, GARBAGE), ("tick", 1.1), ("tick", 1.11)],
-        result=(False, REASON_LINK_LOST, False), events=["CommandDone", "CommandDone", "Lost"],
-        detail="silence: no valid frame for 1.01 s", lost=2, command_timeout_s=2.0,
-        sent=["HB"], corrupt=3, also_pending=True),
+        result=(False, REASON_LINK_LOST, False),
+        events=["CommandDone", "CommandDone", "Lost"],
+        detail="silence: no valid frame for 1.01 s",
+        lost=2,
+        command_timeout_s=2.0,
+        sent=["HB"],
+        corrupt=3,
+        also_pending=True,
+    ),
 }
 
 
@@ -207,7 +278,11 @@ def test_a_ready_session_over_a_table_of_byte_streams(case):
         assert extra.result.reason == REASON_LINK_LOST
     c = s.counters
     assert (c.late_replies, c.lost_commands, c.reconnects, c.frames_corrupt) == (
-        case.get("late", 0), case.get("lost", 0), case.get("reconnects", 0), case.get("corrupt", 0))
+        case.get("late", 0),
+        case.get("lost", 0),
+        case.get("reconnects", 0),
+        case.get("corrupt", 0),
+    )
 
 
 MALFORMED = {
@@ -238,8 +313,9 @@ def test_a_malformed_answer_is_counted_and_answers_nothing(mangle, kind):
         assert cmd.result.ok and kinds(events) == ["CommandDone"]
         return
     assert events == [] and not cmd.done and s.state == READY
-    assert (c.frames_corrupt - before.frames_corrupt, c.frames_invalid - before.frames_invalid) \
-        == ((1, 0) if kind == "corrupt" else (0, 1))
+    assert (c.frames_corrupt - before.frames_corrupt, c.frames_invalid - before.frames_invalid) == (
+        (1, 0) if kind == "corrupt" else (0, 1)
+    )
     assert s.receive_bytes(ack(1), 0.32) and cmd.result.ok, "the next valid frame is read"
 
 
@@ -264,16 +340,27 @@ def test_commands_outside_the_firmwares_limits_are_refused_locally(command, reas
     assert detail in r.detail and s.pending == () and s.data_to_send() == b""
 
 
-@pytest.mark.parametrize("command, error, match", [
-    (("INF", ("1", 0, 0.5)), TypeError, "module '1' must be an int"),
-    (("VNT", (1, True, 0.5)), TypeError, "actuator True"),
-    (("INF", (1, 0, math.nan)), ValueError, "duration_s nan"),
-    (("INF", (1, 0)), TypeError, "must be \\(module, actuator, duration_s\\)"),
-    (("RATE", (2.5,)), TypeError, "hz 2.5 must be an int"),
-    (("CLOSE", (1,)), TypeError, "takes no args"),
-    (("HELLO", ()), ValueError, "verb 'HELLO' is not one of"),
-], ids=["module str", "actuator bool", "duration nan", "two args", "rate float", "close args",
-        "hello is the session's"])
+@pytest.mark.parametrize(
+    "command, error, match",
+    [
+        (("INF", ("1", 0, 0.5)), TypeError, "module '1' must be an int"),
+        (("VNT", (1, True, 0.5)), TypeError, "actuator True"),
+        (("INF", (1, 0, math.nan)), ValueError, "duration_s nan"),
+        (("INF", (1, 0)), TypeError, "must be \\(module, actuator, duration_s\\)"),
+        (("RATE", (2.5,)), TypeError, "hz 2.5 must be an int"),
+        (("CLOSE", (1,)), TypeError, "takes no args"),
+        (("HELLO", ()), ValueError, "verb 'HELLO' is not one of"),
+    ],
+    ids=[
+        "module str",
+        "actuator bool",
+        "duration nan",
+        "two args",
+        "rate float",
+        "close args",
+        "hello is the session's",
+    ],
+)
 def test_malformed_commands_raise_before_anything_is_sent(command, error, match):
     s = ready_session()
     with pytest.raises(error, match=match):
@@ -344,22 +431,20 @@ def test_telemetry_in_si_on_the_unwrapped_firmware_clock():
     s = ready_session()
     top = p.T_MS_MOD
     imu = p.ImuFrame.from_si(3, (top - 10) / 1e3, 2, 0.1, -0.2).encode()
-    stream = (tof(2, top - 20, mm=42) + imu + sta(4, 10)
-              + tof(8, 5, module=2, status=p.TofStatus.TIMEOUT))
+    stream = tof(2, top - 20, mm=42) + imu + sta(4, 10) + tof(8, 5, module=2, status=p.TofStatus.TIMEOUT)
     events = s.receive_bytes(stream, 0.15)
     assert [type(e) for e in events] == [TofSample, ImuSample, StatusSample, TofSample]
     t, imu, st, t2 = events
     assert (t.module, t.distance_m, t.ok, t.host_t_s, t.seq) == (1, 0.042, True, 0.15, 2)
-    assert (imu.module, imu.roll_rad, imu.pitch_rad) == (2, pytest.approx(0.1, abs=1e-4),
-                                                        pytest.approx(-0.2, abs=1e-4))
+    assert (imu.module, imu.roll_rad, imu.pitch_rad) == (2, pytest.approx(0.1, abs=1e-4), pytest.approx(-0.2, abs=1e-4))
     assert (st.valves, st.fills_s, s.last_status) == ("I-----", (0.5,) + (0.0,) * 5, st)
     assert t2.distance_m is None and not t2.ok
-    assert [e.t_s for e in events] == pytest.approx([(top - 20) / 1e3, (top - 10) / 1e3,
-                                                     (top + 10) / 1e3, (top + 5) / 1e3])
+    assert [e.t_s for e in events] == pytest.approx(
+        [(top - 20) / 1e3, (top - 10) / 1e3, (top + 10) / 1e3, (top + 5) / 1e3]
+    )
     assert s.counters.frames_dropped == 3  # seq 4 -> 8
 
 
 def test_events_are_plain_data_with_their_state():
-    assert (Ready.state, Lost.state, Connecting.state, Closed.state) == (READY, LOST, CONNECTING,
-                                                                         CLOSED)
+    assert (Ready.state, Lost.state, Connecting.state, Closed.state) == (READY, LOST, CONNECTING, CLOSED)
     assert BootSeen("EXT", "1.0", 0.5) == BootSeen("EXT", "1.0", 0.5)

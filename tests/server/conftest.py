@@ -7,7 +7,6 @@ import json
 from pathlib import Path
 
 import pytest
-
 from server_helpers import ServerThread, WsClient
 
 REPO = Path(__file__).resolve().parents[2]
@@ -65,5 +64,3 @@ def clients():
     yield make
     for c in made:
         c.close()
-
-

@@ -33,7 +33,7 @@ class ServerThread:
         finally:
             self._ready.set()
 
-    def start(self, wait_ready_link: bool = True) -> "ServerThread":
+    def start(self, wait_ready_link: bool = True) -> ServerThread:
         self._thread.start()
         assert self._ready.wait(10), "server did not start"
         assert self.handle is not None, "server failed to start"
@@ -86,10 +86,18 @@ class ServerThread:
 class WsClient:
     """A WebSocket client of the API (sync): send dicts, receive until a predicate holds."""
 
-    def __init__(self, url: str, token: str | None = None, role: str = "operator",
-                 origin: str | None = None, hello: bool = True, name: str = "test") -> None:
-        self.ws = connect(url, origin=origin, open_timeout=5, close_timeout=1,
-                          max_size=2**22, compression=None).__enter__()
+    def __init__(
+        self,
+        url: str,
+        token: str | None = None,
+        role: str = "operator",
+        origin: str | None = None,
+        hello: bool = True,
+        name: str = "test",
+    ) -> None:
+        self.ws = connect(
+            url, origin=origin, open_timeout=5, close_timeout=1, max_size=2**22, compression=None
+        ).__enter__()
         self.received: list[dict] = []
         self.welcome = None
         self._hb_stop = threading.Event()
@@ -130,7 +138,7 @@ class WsClient:
     def state(self, pred=lambda s: True, timeout: float = 5.0) -> dict:
         return self.recv_until(lambda m: m["type"] == "state" and pred(m), timeout)
 
-    def heartbeats(self, period_s: float = 0.1, **fields) -> "WsClient":
+    def heartbeats(self, period_s: float = 0.1, **fields) -> WsClient:
         """Send heartbeats from a thread until :meth:`stop_heartbeats`; ``fields`` (and
         :attr:`hb_fields`, read at each beat) go into every heartbeat."""
         self._hb_stop.clear()

@@ -12,10 +12,9 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from server_helpers import WsClient, reachable_tip_mm
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
-
-from server_helpers import WsClient, reachable_tip_mm
 
 SERVER_VERBS = {"INF", "VNT", "CLOSE", "ESTOP", "RESET"}
 
@@ -25,7 +24,10 @@ def served(tmp_path_factory):
     rec = tmp_path_factory.mktemp("rec")
     proc = subprocess.Popen(
         [sys.executable, "-m", "softtwin.serve", "--sim", "--port", "0", "--record", str(rec)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     line = proc.stdout.readline()
     m = re.match(r"softtwin serve: listening on (http://127\.0\.0\.1:(\d+)/\?token=(\S+))$", line.strip())
     assert m, (line, proc.stderr.read() if proc.poll() is not None else "")
@@ -62,13 +64,16 @@ def test_the_web_client_or_its_placeholder_is_served_over_http(served):
     assert e.value.code == 404
 
 
-@pytest.mark.parametrize("first, why", [
-    ({"type": "hello", "role": "operator"}, "no token"),
-    ({"type": "hello", "token": "wrong", "role": "operator"}, "wrong token"),
-    ({"type": "estop"}, "not a hello"),
-    ({"type": "move", "position_mm": [0, 0, 100]}, "not a hello"),
-    ("{not json", "not JSON"),
-])
+@pytest.mark.parametrize(
+    "first, why",
+    [
+        ({"type": "hello", "role": "operator"}, "no token"),
+        ({"type": "hello", "token": "wrong", "role": "operator"}, "wrong token"),
+        ({"type": "estop"}, "not a hello"),
+        ({"type": "move", "position_mm": [0, 0, 100]}, "not a hello"),
+        ("{not json", "not JSON"),
+    ],
+)
 def test_a_client_without_the_right_hello_is_refused_with_4001(served, first, why):
     err, code = _refused(served["ws"], first if isinstance(first, str) else json.dumps(first))
     assert err["type"] == "error" and err["code"] == "unauthorized", (why, err)
@@ -111,8 +116,20 @@ def test_a_move_then_sigterm_stops_cleanly_and_the_session_is_recorded(served, p
     assert len(files) == 1
     msgs = list(read_recording(files[0]))
     topics = {t for t, _, _ in msgs}
-    assert {"/robot", "/sensors/tof", "/sensors/imu", "/sensors/status", "/observer/input", "/estimate",
-            "/truth", "/commands", "/events", "/tf", "/tip_pose", "/scene"} <= topics
+    assert {
+        "/robot",
+        "/sensors/tof",
+        "/sensors/imu",
+        "/sensors/status",
+        "/observer/input",
+        "/estimate",
+        "/truth",
+        "/commands",
+        "/events",
+        "/tf",
+        "/tip_pose",
+        "/scene",
+    } <= topics
     # the refused clients reached nothing: the robot got the move's pulses, then the shutdown's CLOSE
     sent = [m["type"] for t, _, m in msgs if t == "/commands" and m["source"] == "server"]
     assert set(sent) <= {"INF", "VNT", "CLOSE"} and sent[-1] == "CLOSE" and "INF" in sent
@@ -129,13 +146,18 @@ def test_a_move_then_sigterm_stops_cleanly_and_the_session_is_recorded(served, p
     assert {c.topic: c.message_encoding for c in summary.channels.values()}["/tip_pose"] == "json"
     assert set(names) == {TOPICS[t] for t in topics}
 
-    r = subprocess.run([sys.executable, "-m", "softtwin.replay", str(files[0]), "--json"],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "softtwin.replay", str(files[0]), "--json"], capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 0, r.stderr
     st = json.loads(r.stdout)
     assert st["observer"] == "cc" and st["valid_rows"] > 50
     assert st["vs_recorded_mm"]["max"] < 1e-6  # the same observer gives the same estimate
     assert st["error_table_mm"]["3D"]["mae"] < 5.0
-    r = subprocess.run([sys.executable, "-m", "softtwin.replay", str(files[0]), "--observer", "rigid"],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "softtwin.replay", str(files[0]), "--observer", "rigid"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 0 and "Global" in r.stdout and "MAE" in r.stdout, r.stderr

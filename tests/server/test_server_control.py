@@ -6,7 +6,6 @@ import time
 
 import numpy as np
 import pytest
-
 from server_helpers import reachable_tip_mm
 
 FAR = [55, 50, 52, 50, 56, 51]  # actuator lengths [mm] of a target a few seconds away
@@ -71,8 +70,10 @@ def test_heartbeat_loss_stops_the_move_within_500_ms(server, clients):
     closes = wait_lines(server.twin, t_last, {"CLOSE"})
     assert closes, "no CLOSE reached the robot"
     dt = closes[0][0] - t_last
-    print(f"heartbeat loss: CLOSE {dt * 1e3:.0f} ms after the last message "
-          f"({(dt - 0.5) * 1e3:.1f} ms after the 500 ms limit)")
+    print(
+        f"heartbeat loss: CLOSE {dt * 1e3:.0f} ms after the last message "
+        f"({(dt - 0.5) * 1e3:.1f} ms after the 500 ms limit)"
+    )
     assert 0.5 <= dt <= 0.6
     op.state(lambda s: s["mode"] == "stopped")
     time.sleep(0.6)
@@ -93,8 +94,10 @@ def test_an_estop_from_a_viewer_vents_every_actuator_within_100_ms(server, clien
     dt_state = s["_t"] - t0
     esc = wait_lines(server.twin, t0, {"ESTOP"})
     dt_wire = esc[0][0] - t0
-    print(f"e-stop: ESTOP at the robot after {dt_wire * 1e3:.1f} ms, all vents open in the "
-          f"state after {dt_state * 1e3:.1f} ms")
+    print(
+        f"e-stop: ESTOP at the robot after {dt_wire * 1e3:.1f} ms, all vents open in the "
+        f"state after {dt_state * 1e3:.1f} ms"
+    )
     assert dt_state < 0.1 and dt_wire < 0.1
     assert server.twin.valve_states() == "VVVVVV"
     assert s["mode"] == "estop" and "ESTOP" in s["faults"]
@@ -163,7 +166,7 @@ def test_stopping_the_server_mid_move_closes_the_valves(make_server, clients):
     t0 = time.monotonic()
     srv.stop()
     verbs = [v for _, v in lines_after(srv.twin, t0)]
-    assert "CLOSE" in verbs and not {"INF", "VNT"} & set(verbs[verbs.index("CLOSE"):])
+    assert "CLOSE" in verbs and not {"INF", "VNT"} & set(verbs[verbs.index("CLOSE") :])
     assert srv.rc == 0
     assert srv.twin.valve_states() == "------"
 
@@ -294,7 +297,7 @@ def test_the_imu_calibration_survives_a_reconnection_and_replays_as_recorded(mak
     op.state(lambda s: s["link"] == "unknown", 3)
     time.sleep(0.2)
     srv.twin.replug()
-    s = op.state(lambda s: s["valid"], 5)  # valid again without a new calibration window
+    op.state(lambda s: s["valid"], 5)  # valid again without a new calibration window
     assert np.array_equal(srv.service.observer.R_tare, R)
     time.sleep(0.5)
     op.close()

@@ -19,9 +19,17 @@ def test_a_recording_round_trips_through_the_mcap_reader_with_its_schemas(tmp_pa
     path = tmp_path / "r.mcap"
     rec = Recorder(path, metadata={"robot": "PETER"})
     rec.write("/events", {"kind": "note", "message": "hello", "data": {"x": math.nan}})
-    rec.write("/tip_pose", {"timestamp": {"sec": 1, "nsec": 2}, "frame_id": "world",
-                       "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.1},
-                                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}})
+    rec.write(
+        "/tip_pose",
+        {
+            "timestamp": {"sec": 1, "nsec": 2},
+            "frame_id": "world",
+            "pose": {
+                "position": {"x": 0.0, "y": 0.0, "z": 0.1},
+                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+            },
+        },
+    )
     rec.write("/estimate", {"t_s": 0.5, "valid": True, "tip_m": np.array([0.0, 0.0, 0.1])})
     with pytest.raises(ValueError):
         rec.write("/nope", {})
@@ -38,7 +46,10 @@ def test_a_recording_round_trips_through_the_mcap_reader_with_its_schemas(tmp_pa
         summary = reader.get_summary()
         meta = list(reader.iter_metadata())
     schemas = {s.name: json.loads(s.data) for s in summary.schemas.values()}
-    assert schemas["foxglove.PoseInFrame"]["properties"]["pose"]["properties"]["orientation"]["title"] == "foxglove.Quaternion"
+    assert (
+        schemas["foxglove.PoseInFrame"]["properties"]["pose"]["properties"]["orientation"]["title"]
+        == "foxglove.Quaternion"
+    )
     assert meta[0].name == "softtwin" and meta[0].metadata["robot"] == "PETER"
 
 
@@ -66,10 +77,12 @@ def test_a_recording_survives_the_server_being_killed(tmp_path):
     import sys
 
     path = tmp_path / "k.mcap"
-    code = ("import sys, time; from softtwin.recording import Recorder\n"
-            f"rec = Recorder({str(path)!r}, flush_period_s=60)\n"
-            "for i in range(50): rec.write('/events', {'kind': 'n', 'message': str(i)})\n"
-            "time.sleep(0.3); print('written', flush=True); time.sleep(60)\n")
+    code = (
+        "import sys, time; from softtwin.recording import Recorder\n"
+        f"rec = Recorder({str(path)!r}, flush_period_s=60)\n"
+        "for i in range(50): rec.write('/events', {'kind': 'n', 'message': str(i)})\n"
+        "time.sleep(0.3); print('written', flush=True); time.sleep(60)\n"
+    )
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "written"
     os.kill(proc.pid, signal.SIGKILL)  # no close(): the writer process sees end-of-file
@@ -131,8 +144,17 @@ def test_replay_of_a_recording_without_observer_input_uses_the_sensor_frames(tmp
         pose = fk_lengths(geo, L)
         tof, roll, pitch = sensor_readings(geo, pose)
         for m in range(2):
-            rec.write("/sensors/imu", {"module": m + 1, "roll_rad": float(roll[m]), "pitch_rad": float(pitch[m]),
-                                       "calib": 3, "status": 0, "t_s": t})
+            rec.write(
+                "/sensors/imu",
+                {
+                    "module": m + 1,
+                    "roll_rad": float(roll[m]),
+                    "pitch_rad": float(pitch[m]),
+                    "calib": 3,
+                    "status": 0,
+                    "t_s": t,
+                },
+            )
             if k % 7 == 0:
                 rec.write("/sensors/tof", {"module": m + 1, "distance_m": float(tof[m]), "status": 0, "t_s": t})
         rec.write("/truth", {"t_s": t, "tip_m": pose.p_tip.tolist()})

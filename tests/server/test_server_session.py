@@ -7,9 +7,8 @@ import socket
 import time
 
 import pytest
-from websockets.exceptions import ConnectionClosed
-
 from server_helpers import reachable_tip_mm
+from websockets.exceptions import ConnectionClosed
 
 MOTION_VERBS = {"INF", "VNT"}
 
@@ -18,8 +17,7 @@ def errors(c, ref=None):
     return [m for m in c.received if m["type"] == "error" and (ref is None or m.get("ref") == ref)]
 
 
-def test_a_client_gets_welcome_robot_lease_state_and_states_that_follow_the_schema(
-        server, clients, schema_validator):
+def test_a_client_gets_welcome_robot_lease_state_and_states_that_follow_the_schema(server, clients, schema_validator):
     c = clients(server, "operator")
     w = c.welcome
     assert w["type"] == "welcome" and w["role"] == "operator" and w["protocol"] == 1
@@ -48,8 +46,12 @@ def test_viewer_cannot_move_the_robot(server, clients):
     viewer = clients(server, "viewer", name="watcher")
     assert viewer.welcome["role"] == "viewer"
     target = reachable_tip_mm(server.service.robot, [50] * 6)
-    for msg in ({"type": "move", "position_mm": target}, {"type": "set_target", "position_mm": target},
-                {"type": "reset"}, {"type": "set_geometry", "robot": server.service.robot.to_dict()}):
+    for msg in (
+        {"type": "move", "position_mm": target},
+        {"type": "set_target", "position_mm": target},
+        {"type": "reset"},
+        {"type": "set_geometry", "robot": server.service.robot.to_dict()},
+    ):
         viewer.send(msg)
         e = viewer.recv_until(lambda m: m["type"] == "error")
         assert e["code"] == "lease_held" and e["ref"] == msg["type"], e
@@ -112,12 +114,15 @@ def test_a_geometry_edit_is_validated_accepted_and_broadcast(server, clients):
     assert server.service.observer.robot.tool_offset == pytest.approx(0.010)
 
 
-@pytest.mark.parametrize("edit, key", [
-    (lambda r: r["modules"][0].update(length_max_mm=40.0), "modules[0].length_max_mm"),
-    (lambda r: r["modules"][1].update(radius_mm=-3.0), "modules[1].radius_mm"),
-    (lambda r: r["modules"][0].update(colour="red"), "modules[0].colour"),
-    (lambda r: r["modules"].append(dict(r["modules"][0])), "modules"),
-])
+@pytest.mark.parametrize(
+    "edit, key",
+    [
+        (lambda r: r["modules"][0].update(length_max_mm=40.0), "modules[0].length_max_mm"),
+        (lambda r: r["modules"][1].update(radius_mm=-3.0), "modules[1].radius_mm"),
+        (lambda r: r["modules"][0].update(colour="red"), "modules[0].colour"),
+        (lambda r: r["modules"].append(dict(r["modules"][0])), "modules"),
+    ],
+)
 def test_a_geometry_edit_is_refused_naming_the_key(server, clients, edit, key):
     op = clients(server, "operator")
     robot = server.service.robot.to_dict()
@@ -179,12 +184,18 @@ def test_the_same_target_sent_again_keeps_its_preview(server, clients):
 
 def test_malformed_messages_get_an_error_and_keep_the_connection(server, clients):
     c = clients(server, "viewer")
-    cases = [("{not json", "bad_json"), ("[1, 2]", "bad_message"), ('{"type": "fly"}', "unknown_type"),
-             ('{"type": "welcome"}', "unknown_type"), ('{"no": "type"}', "bad_message"),
-             ('{"type": "stop", "now": true}', "bad_message"),
-             ('{"type": "set_target", "position_mm": ["1", "2", "3"]}', "invalid_target"),
-             ('{"type": "heartbeat", "t_ms": NaN}', "bad_json"), (b"\x00\x01binary", "bad_message"),
-             ('{"type": "set_observer", "name": "magic"}', "lease_held")]
+    cases = [
+        ("{not json", "bad_json"),
+        ("[1, 2]", "bad_message"),
+        ('{"type": "fly"}', "unknown_type"),
+        ('{"type": "welcome"}', "unknown_type"),
+        ('{"no": "type"}', "bad_message"),
+        ('{"type": "stop", "now": true}', "bad_message"),
+        ('{"type": "set_target", "position_mm": ["1", "2", "3"]}', "invalid_target"),
+        ('{"type": "heartbeat", "t_ms": NaN}', "bad_json"),
+        (b"\x00\x01binary", "bad_message"),
+        ('{"type": "set_observer", "name": "magic"}', "lease_held"),
+    ]
     op = clients(server, "operator")
     op.state(lambda s: s["valid"])
     for text, code in cases:
@@ -234,8 +245,12 @@ def test_a_client_that_never_reads_is_dropped_and_the_others_keep_their_stream(m
     sock = socket.socket()
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
     sock.connect((host, port))
-    sock.sendall((f"GET /ws HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-                  "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+    sock.sendall(
+        (
+            f"GET /ws HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+            "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n"
+        ).encode()
+    )
     hello = json.dumps({"type": "hello", "token": srv.token, "role": "viewer", "client": "sleeper"}).encode()
     mask = b"\x01\x02\x03\x04"
     sock.sendall(bytes([0x81, 0x80 | len(hello)]) + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(hello)))
@@ -257,9 +272,12 @@ def test_a_client_that_never_reads_is_dropped_and_the_others_keep_their_stream(m
     while time.monotonic() - t < 0.3:
         reader.state(timeout=1)
         n += 1
-    print(f"\n[FAULT 17 slow client] a client that never reads was dropped {t_drop:.2f} s after it joined "
-          f"(send time-out 0.5 s once its socket filled); the other viewer's longest gap meanwhile "
-          f"{max(gaps, default=0) * 1e3:.0f} ms, then {n / 0.3:.0f} states/s (stream 100/s)", flush=True)
+    print(
+        f"\n[FAULT 17 slow client] a client that never reads was dropped {t_drop:.2f} s after it joined "
+        f"(send time-out 0.5 s once its socket filled); the other viewer's longest gap meanwhile "
+        f"{max(gaps, default=0) * 1e3:.0f} ms, then {n / 0.3:.0f} states/s (stream 100/s)",
+        flush=True,
+    )
     assert n >= 15  # 100 Hz stream to the reader
     sock.close()
 
@@ -268,8 +286,11 @@ def test_refused_clients_reach_nothing_on_the_serial_line(server):
     from websockets.exceptions import InvalidStatus
     from websockets.sync.client import connect
 
-    for first in ({"type": "estop"}, {"type": "hello", "token": "nope", "role": "operator"},
-                  {"type": "hello", "role": "operator"}):
+    for first in (
+        {"type": "estop"},
+        {"type": "hello", "token": "nope", "role": "operator"},
+        {"type": "hello", "role": "operator"},
+    ):
         with connect(server.ws_url, open_timeout=5) as ws:
             ws.send(json.dumps(first))
             assert json.loads(ws.recv(timeout=3))["code"] == "unauthorized"

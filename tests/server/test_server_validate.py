@@ -7,8 +7,7 @@ import json
 
 import pytest
 
-from softtwin.server.validate import (CLIENT_TYPES, MessageError, parse_json,
-                                      validate_client_message)
+from softtwin.server.validate import CLIENT_TYPES, MessageError, parse_json, validate_client_message
 
 
 def verdict(msg) -> tuple[bool, str]:
@@ -31,8 +30,28 @@ def test_validator_agrees_with_the_schema_on_every_example(examples, schema_vali
             assert verdict(msg) == (False, "unknown_type"), ex["name"]
 
 
-_WRONG = ["x", "", 1, 0, -1, 1.5, 3.0, 1e308, True, False, None, [], [1, 2, 3], {}, {"a": 1},
-          "a" * 300, ["1", "2", "3"], [1, 2], [1, 2, 3, 4], [0, 0, True]]
+_WRONG = [
+    "x",
+    "",
+    1,
+    0,
+    -1,
+    1.5,
+    3.0,
+    1e308,
+    True,
+    False,
+    None,
+    [],
+    [1, 2, 3],
+    {},
+    {"a": 1},
+    "a" * 300,
+    ["1", "2", "3"],
+    [1, 2],
+    [1, 2, 3, 4],
+    [0, 0, True],
+]
 
 
 def _mutations(msg: dict):
@@ -92,21 +111,39 @@ def test_every_client_type_is_known_to_the_schema(schema):
         assert defs[t]["properties"]["type"]["const"] == t
 
 
-@pytest.mark.parametrize("msg, code, field", [
-    ({"type": "set_target", "position_mm": [1, "2", 3]}, "invalid_target", "position_mm[1]"),
-    ({"type": "set_target", "position_mm": [1, 2]}, "invalid_target", "position_mm"),
-    ({"type": "set_target", "platform": 0, "position_mm": [1, 2, 3]}, "invalid_target", "platform"),
-    ({"type": "move", "tolerance_mm": -1}, "bad_message", "tolerance_mm"),
-    ({"type": "stop", "now": True}, "bad_message", "now"),
-    ({"type": "lease", "action": "steal"}, "bad_message", "action"),
-    ({"type": "fly"}, "unknown_type", "type"),
-    ({"position_mm": [0, 0, 0]}, "bad_message", "type"),
-    ({"type": "hello", "role": "operator"}, "bad_message", "token"),
-    ({"type": "set_geometry", "robot": {"name": "x", "modules": [{
-        "actuators": 2, "radius_mm": 30, "platform_height_mm": 5, "length_min_mm": 46,
-        "length_max_mm": 60}]}},
-     "invalid_geometry", "robot.modules[0].actuators"),
-])
+@pytest.mark.parametrize(
+    "msg, code, field",
+    [
+        ({"type": "set_target", "position_mm": [1, "2", 3]}, "invalid_target", "position_mm[1]"),
+        ({"type": "set_target", "position_mm": [1, 2]}, "invalid_target", "position_mm"),
+        ({"type": "set_target", "platform": 0, "position_mm": [1, 2, 3]}, "invalid_target", "platform"),
+        ({"type": "move", "tolerance_mm": -1}, "bad_message", "tolerance_mm"),
+        ({"type": "stop", "now": True}, "bad_message", "now"),
+        ({"type": "lease", "action": "steal"}, "bad_message", "action"),
+        ({"type": "fly"}, "unknown_type", "type"),
+        ({"position_mm": [0, 0, 0]}, "bad_message", "type"),
+        ({"type": "hello", "role": "operator"}, "bad_message", "token"),
+        (
+            {
+                "type": "set_geometry",
+                "robot": {
+                    "name": "x",
+                    "modules": [
+                        {
+                            "actuators": 2,
+                            "radius_mm": 30,
+                            "platform_height_mm": 5,
+                            "length_min_mm": 46,
+                            "length_max_mm": 60,
+                        }
+                    ],
+                },
+            },
+            "invalid_geometry",
+            "robot.modules[0].actuators",
+        ),
+    ],
+)
 def test_refusals_name_the_field(msg, code, field):
     with pytest.raises(MessageError) as e:
         validate_client_message(msg)
@@ -115,8 +152,12 @@ def test_refusals_name_the_field(msg, code, field):
 
 
 def test_nan_and_infinity_are_not_json():
-    for text in ('{"type":"set_target","position_mm":[NaN,0,0]}', '{"type":"heartbeat","t_ms":Infinity}',
-                 "{not json", ""):
+    for text in (
+        '{"type":"set_target","position_mm":[NaN,0,0]}',
+        '{"type":"heartbeat","t_ms":Infinity}',
+        "{not json",
+        "",
+    ):
         with pytest.raises(MessageError) as e:
             parse_json(text)
         assert e.value.code == "bad_json"

@@ -57,8 +57,7 @@ def run_cli(capsys, *args) -> tuple[int, str, str]:
 
 
 def test_json_is_one_object_with_the_papers_table(capsys):
-    rc, out, err = run_cli(capsys, "--sim", "--robot", PETER, "--duration-s", "2",
-                           "--seed", "3", "--json")
+    rc, out, err = run_cli(capsys, "--sim", "--robot", PETER, "--duration-s", "2", "--seed", "3", "--json")
     assert rc == 0 and err == ""  # no progress bar when stderr is not a terminal
     doc = json.loads(out)
     assert {"observer", "samples", "table", "robot_length_mm", "seed", "duration_s"} <= set(doc)
@@ -71,15 +70,18 @@ def test_json_is_one_object_with_the_papers_table(capsys):
 
 
 def test_the_same_seed_gives_the_same_numbers_and_another_seed_others(capsys):
-    runs = [run_cli(capsys, "--sim", "--robot", PETER, "--duration-s", "1.5", "--seed", s,
-                    "--observer", "rigid", "--json")[1] for s in ("5", "5", "6")]
+    runs = [
+        run_cli(capsys, "--sim", "--robot", PETER, "--duration-s", "1.5", "--seed", s, "--observer", "rigid", "--json")[
+            1
+        ]
+        for s in ("5", "5", "6")
+    ]
     assert runs[0] == runs[1] and runs[0] != runs[2]
 
 
 def test_text_output_is_the_papers_table_and_plot_writes_a_png(capsys, tmp_path):
     png = tmp_path / "xy.png"
-    rc, out, _ = run_cli(capsys, "--sim", "--robot", PETER, "--duration-s", "1.5",
-                         "--plot", str(png))
+    rc, out, _ = run_cli(capsys, "--sim", "--robot", PETER, "--duration-s", "1.5", "--plot", str(png))
     assert rc == 0
     assert "MAE" in out and "Global" in out and "% of the robot length" in out
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

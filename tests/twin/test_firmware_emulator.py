@@ -110,13 +110,18 @@ def sta(frames) -> list:
 
 # --------------------------------------------------------------------------- shared vectors
 
+
 def test_vectors_robot_is_the_robot_the_emulator_announces(peter):
     r = V["robot"]
     b = Bench(peter)
     (ver,) = b.send(HELLO_0)
-    assert (ver.modules, ",".join(map(str, ver.actuators)), ver.pulse_max_ms, ver.fill_max_ms,
-            ver.watchdog_ms) == (r["modules"], r["actuators"], r["pulse_max_ms"],
-                                 r["fill_max_ms"], r["watchdog_ms"])
+    assert (ver.modules, ",".join(map(str, ver.actuators)), ver.pulse_max_ms, ver.fill_max_ms, ver.watchdog_ms) == (
+        r["modules"],
+        r["actuators"],
+        r["pulse_max_ms"],
+        r["fill_max_ms"],
+        r["watchdog_ms"],
+    )
 
 
 @pytest.mark.parametrize("v", V["commands"], ids=[v["name"] for v in V["commands"]])
@@ -176,7 +181,7 @@ def test_stream_vector_is_cut_into_lines_as_the_firmware_does(bench, v, piecewis
     data = _bytes(v, "stream")
     bad = bench.fw.rx_bad
     answers = []
-    for chunk in ([data[i:i + 1] for i in range(len(data))] if piecewise else [data]):
+    for chunk in [data[i : i + 1] for i in range(len(data))] if piecewise else [data]:
         answers += bench.send(chunk)
     verbs = v["verbs"].split(",") if v["verbs"] else []
     assert bench.fw.rx_overflow == 0
@@ -195,6 +200,7 @@ def test_every_frame_the_emulator_sends_is_a_valid_firmware_frame(peter):
 
 
 # --------------------------------------------------------------------------- boot and window
+
 
 def test_boot_is_sent_once_after_reset_with_seq_0_and_the_cause(peter):
     b = Bench(peter)
@@ -226,6 +232,7 @@ def test_a_duplicate_is_answered_again_and_not_executed_again(bench):
 
 
 # --------------------------------------------------------------------------- watchdog
+
 
 def test_watchdog_closes_every_valve_300_ms_after_the_last_valid_host_frame(peter):
     b = Bench(peter, sim=True)
@@ -275,6 +282,7 @@ def test_a_dropped_line_does_not_feed_the_watchdog(bench):
 
 # --------------------------------------------------------------------------- limits
 
+
 def test_fill_limit_refuses_an_inflation_that_would_exceed_fill_max_ms(bench):
     for _ in range(3):
         assert bench.cmd(p.InfFrame, 1, 0, 2000) == "ACK"
@@ -316,6 +324,7 @@ def test_the_limits_are_configurable_and_announced(peter):
 
 
 # --------------------------------------------------------------------------- scheduler
+
 
 def test_a_pulse_ends_on_time_and_its_fill_counts_every_ms(bench):
     bench.cmd(p.InfFrame, 1, 2, 250)
@@ -370,6 +379,7 @@ def test_estop_latches_until_reset_and_reset_is_refused_while_the_input_is_press
 
 
 # --------------------------------------------------------------------------- telemetry
+
 
 def test_sta_and_imu_come_at_the_rate_in_firmware_ms_since_boot(peter):
     b = Bench(peter, sim=True, baud=115200)

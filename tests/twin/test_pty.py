@@ -10,8 +10,8 @@ import time
 from pathlib import Path
 
 import pytest
-import serial
 
+import serial
 from softtwin import protocol as p
 from softtwin.link import LOST, READY, SerialLink
 from softtwin.twin.pty import PtyTwin
@@ -61,8 +61,11 @@ def twin(peter, tmp_path):
 
 
 def per_s(frames, cls, t0_ms, t1_ms, **match) -> float:
-    n = sum(1 for f in frames if isinstance(f, cls) and t0_ms <= f.t_ms < t1_ms
-            and all(getattr(f, k) == v for k, v in match.items()))
+    n = sum(
+        1
+        for f in frames
+        if isinstance(f, cls) and t0_ms <= f.t_ms < t1_ms and all(getattr(f, k) == v for k, v in match.items())
+    )
     return n / ((t1_ms - t0_ms) / 1000.0)
 
 
@@ -177,8 +180,13 @@ def test_frame_faults_on_the_pty_are_counted_by_the_link_which_stays_up(twin):
 def test_softtwin_sim_prints_its_device_and_stops_cleanly_on_sigterm(tmp_path):
     link = tmp_path / "robot"
     env = dict(os.environ, PYTHONPATH=str(REPO / "src"))
-    proc = subprocess.Popen([sys.executable, "-m", "softtwin.sim", "--link", str(link)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "softtwin.sim", "--link", str(link)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         path = proc.stdout.readline().strip()
         assert path.startswith("/dev/") and os.path.realpath(link) == path

@@ -94,7 +94,10 @@ def test_the_simulated_noise_matches_the_real_rest_noise():
     real = load_tof_stream(d / "tof-stream" / "2024-09-24-data.csv").tof_m[:770] * 1000  # 110 s at rest
     sim = TofModel().measure(np.full(770, real.mean() / 1000), False, rng()) * 1000
     assert sim.std() == pytest.approx(real.std(), rel=0.1)
-    assert abs(np.mean(np.abs(sim - sim.mean()) > 2 * sim.std()) - np.mean(np.abs(real - real.mean()) > 2 * real.std())) < 0.02
+    assert (
+        abs(np.mean(np.abs(sim - sim.mean()) > 2 * sim.std()) - np.mean(np.abs(real - real.mean()) > 2 * real.std()))
+        < 0.02
+    )
 
 
 # --- IMU ---------------------------------------------------------------------------------
@@ -135,7 +138,9 @@ def test_an_imu_without_bias_has_none():
 def test_sensor_parameters_round_trip_through_their_toml_table():
     p = SensorParams()
     assert SensorParams.from_table(p.to_table()) == p
-    assert {"tof_rate_hz", "tof_sigma_rel", "tof_outlier_prob", "imu_rate_hz", "imu_sigma_deg", "imu_bias_deg"} <= set(p.to_table())
+    assert {"tof_rate_hz", "tof_sigma_rel", "tof_outlier_prob", "imu_rate_hz", "imu_sigma_deg", "imu_bias_deg"} <= set(
+        p.to_table()
+    )
     with pytest.raises(ValueError, match="sensors.tof_rate: unknown key"):
         SensorParams.from_table({"tof_rate": 7})
     with pytest.raises(ValueError, match="tof_outlier_prob"):

@@ -37,6 +37,7 @@ def bent(sim: SimulatedRobot, t_s: float = 1.0) -> SimulatedRobot:
 
 # --------------------------------------------------------------------------- clocks
 
+
 def test_virtual_clock_is_exact_and_moves_only_when_told():
     c = VirtualClock()
     for _ in range(3):
@@ -62,6 +63,7 @@ def test_virtual_clock_sleep_runs_its_driver_and_real_clock_really_sleeps():
 
 
 # --------------------------------------------------------------------------- plant and truth
+
 
 def test_actuators_start_at_rest_and_a_fill_lengthens_only_its_actuator(peter):
     sim = SimulatedRobot(peter)
@@ -107,7 +109,10 @@ def test_the_valve_log_records_every_change_and_both_valves_are_never_open(peter
     sim.set_valves(*valves(vent=[0]), t_s=0.3)
     sim.set_valves(*valves(), t_s=0.5)
     assert [(round(e.t_s, 9), e.actuator, e.state) for e in sim.valve_log] == [
-        (0.1, 0, Valve.INFLATE), (0.3, 0, Valve.VENT), (0.5, 0, Valve.CLOSED)]
+        (0.1, 0, Valve.INFLATE),
+        (0.3, 0, Valve.VENT),
+        (0.5, 0, Valve.CLOSED),
+    ]
     with pytest.raises(ValueError, match="both valves"):
         sim.set_valves(*valves(1, vent=[1]))
 
@@ -127,6 +132,7 @@ def test_over_length_and_burst_are_logged(peter):
 
 
 # --------------------------------------------------------------------------- sensors
+
 
 def run_sensors(sim: SimulatedRobot, t_end: float, dt: float = 0.01) -> list:
     out = []
@@ -165,19 +171,25 @@ def test_readings_are_the_true_pose_plus_the_noise_of_the_sensor_models(peter):
 
 def test_the_same_seed_gives_the_same_readings_and_another_seed_others(peter):
     def readings(seed):
-        return [(type(x).__name__, x.t_s, getattr(x, "distance_m", None), getattr(x, "roll_rad", None))
-                for x in run_sensors(bent(SimulatedRobot(peter, seed=seed)), 2.0, 0.02)]
+        return [
+            (type(x).__name__, x.t_s, getattr(x, "distance_m", None), getattr(x, "roll_rad", None))
+            for x in run_sensors(bent(SimulatedRobot(peter, seed=seed)), 2.0, 0.02)
+        ]
+
     assert readings(7) == readings(7)
     assert readings(7) != readings(8)
 
 
-@pytest.mark.parametrize("fault, check", [
-    ("zero", lambda xs: all(x.distance_m == 0.0 and x.status == 0 for x in xs)),
-    ("max", lambda xs: all(x.distance_m == 8.19 for x in xs)),
-    ("no_sensor", lambda xs: all(x.distance_m is None and x.status == p.TofStatus.NO_SENSOR for x in xs)),
-    ("silent", lambda xs: xs == []),
-    ("freeze", lambda xs: len({x.distance_m for x in xs}) == 1 and len({x.t_s for x in xs}) == len(xs)),
-])
+@pytest.mark.parametrize(
+    "fault, check",
+    [
+        ("zero", lambda xs: all(x.distance_m == 0.0 and x.status == 0 for x in xs)),
+        ("max", lambda xs: all(x.distance_m == 8.19 for x in xs)),
+        ("no_sensor", lambda xs: all(x.distance_m is None and x.status == p.TofStatus.NO_SENSOR for x in xs)),
+        ("silent", lambda xs: xs == []),
+        ("freeze", lambda xs: len({x.distance_m for x in xs}) == 1 and len({x.t_s for x in xs}) == len(xs)),
+    ],
+)
 def test_tof_fault_switches(peter, fault, check):
     sim = bent(SimulatedRobot(peter))
     run_sensors(sim, 1.5)
@@ -196,6 +208,7 @@ def test_the_outlier_fault_gives_ten_times_the_outliers(peter):
         sigma = sim.models.params.tof_sigma_rel
         n_out = sum(abs(x.distance_m - x.true_m) > 2.9 * sigma * x.true_m for x in xs)
         return n_out, len(xs), sim.models.params.tof_outlier_prob
+
     calm, n, prob = outliers(None)  # at rest: no outliers (they come only while moving)
     wild, _, _ = outliers("outliers")
     assert calm <= 1 and wild >= max(4, 0.3 * 10 * prob * n)
@@ -218,6 +231,7 @@ def test_imu_fault_switches(peter):
 
 
 # --------------------------------------------------------------------------- VirtualDevice
+
 
 def test_virtual_device_handshakes_and_delivers_telemetry_in_si(peter):
     got = []

@@ -30,8 +30,12 @@ def bent_pose(geo):
 
 
 def nan_pose(pose):
-    return kin.Pose(*(np.full_like(np.asarray(a, float), np.nan) for a in (
-        pose.p_lower, pose.R_lower, pose.p_upper, pose.R_upper, pose.p_tip, pose.lengths)))
+    return kin.Pose(
+        *(
+            np.full_like(np.asarray(a, float), np.nan)
+            for a in (pose.p_lower, pose.R_lower, pose.p_upper, pose.R_upper, pose.p_tip, pose.lengths)
+        )
+    )
 
 
 def test_a_disc_at_both_ends_of_every_module_and_a_segment_per_actuator(robot, geo, bent_pose):
@@ -61,15 +65,17 @@ def test_actuators_are_coloured_by_their_valves():
 
 def test_the_foxglove_scene_is_the_scene_geometry_with_the_one_style(robot, geo, bent_pose):
     g = scene.scene_geometry(geo, bent_pose)
-    up = fx.scene_update(geo, bent_pose, 1_500_000_000, target_m=[0.0, 0.01, 0.1], valves="I-V---",
-                         prefix="peter/")
+    up = fx.scene_update(geo, bent_pose, 1_500_000_000, target_m=[0.0, 0.01, 0.1], valves="I-V---", prefix="peter/")
     json.dumps(up)  # plain JSON
     (e,) = up["entities"]
     assert e["frame_id"] == "peter/world" and e["timestamp"] == {"sec": 1, "nsec": 500_000_000}
     assert len(e["cylinders"]) == g.n_discs
     c = e["cylinders"][2]
-    assert c["size"] == {"x": pytest.approx(g.diameters_m[2]), "y": pytest.approx(g.diameters_m[2]),
-                         "z": scene.DISC_THICKNESS_M}
+    assert c["size"] == {
+        "x": pytest.approx(g.diameters_m[2]),
+        "y": pytest.approx(g.diameters_m[2]),
+        "z": scene.DISC_THICKNESS_M,
+    }
     assert [c["pose"]["position"][k] for k in "xyz"] == pytest.approx(list(g.positions_m[2]))
     (line,) = e["lines"]
     assert line["type"] == fx.LINE_LIST and line["thickness"] == scene.ACTUATOR_THICKNESS_M

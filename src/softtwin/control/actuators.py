@@ -5,7 +5,7 @@ cumulative-inflation counter (:class:`FillBudget`)."""
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -128,8 +128,12 @@ class ActuatorModel:
         else:
             self.advance_to(t_s)
             st = self._live().state.copy()
-        st = PlantState(np.where(mask, y, st.x_m), np.where(mask, self.k * y, st.creep_m),
-                        np.where(mask, y, st.memory_m), np.zeros(self.n, bool))
+        st = PlantState(
+            np.where(mask, y, st.x_m),
+            np.where(mask, self.k * y, st.creep_m),
+            np.where(mask, y, st.memory_m),
+            np.zeros(self.n, bool),
+        )
         self.plant = Plant(self.params, t0_s=float(t_s), state=st)
         for j in np.flatnonzero(mask):
             self.pulses.pop(int(j), None)
@@ -285,8 +289,14 @@ class ActuatorModel:
         for _ in range(rounds):
             for j in np.flatnonzero(valve):
                 p = self.params[j]
-                pulse = pulse_for_elongation(p.rest_length_mm + y0[j] * 1e3, p.rest_length_mm + y_goal[j] * 1e3, p,
-                                             max_pulse_s=max_s, settled=False, tolerance_mm=1e-6)
+                pulse = pulse_for_elongation(
+                    p.rest_length_mm + y0[j] * 1e3,
+                    p.rest_length_mm + y_goal[j] * 1e3,
+                    p,
+                    max_pulse_s=max_s,
+                    settled=False,
+                    tolerance_mm=1e-6,
+                )
                 T[j] = pulse.duration_s if int(pulse.valve) == int(valve[j]) else 0.0
             sim = self.simulate(valve, T, horizon_s)
             got = sim["aim"] - sim["free_aim"]

@@ -8,8 +8,9 @@ window is fused (``_fuse``) and what a cycle commands (``_plan``).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import replace
-from typing import Protocol, Sequence
+from typing import Protocol
 
 import numpy as np
 
@@ -139,8 +140,14 @@ class LoopBase:
     t_end: float | None  # when the move ended [s]
     suspect: tuple | None
 
-    def __init__(self, robot: Robot, device: Device, config: LoopConfig,
-                 params: ActuatorParams | Sequence[ActuatorParams] | None = None, clock=None):
+    def __init__(
+        self,
+        robot: Robot,
+        device: Device,
+        config: LoopConfig,
+        params: ActuatorParams | Sequence[ActuatorParams] | None = None,
+        clock=None,
+    ):
         self.robot = robot
         self.device = device
         self.clock = clock
@@ -159,9 +166,15 @@ class LoopBase:
         self.budget = FillBudget(N, safety.fill_max_s)
         burst = float(robot.table("actuator").get("burst_length_mm", 90.0)) * 1e-3
         self.limits = Limits.of(self.geo, safety.limit_margin_m, burst)
-        self.checks = SensorChecks(self.geo, self.model, self.limits.lo, self.limits.hi_physical,
-                                   implausible_m=safety.implausible_m, jump_max_m=safety.jump_max_m,
-                                   frozen_bend_m=safety.frozen_bend_m)
+        self.checks = SensorChecks(
+            self.geo,
+            self.model,
+            self.limits.lo,
+            self.limits.hi_physical,
+            implausible_m=safety.implausible_m,
+            jump_max_m=safety.jump_max_m,
+            frozen_bend_m=safety.frozen_bend_m,
+        )
         self.mismatch = MismatchFilter(N)
         self._obs_R = observation_covariance(self.geo, noise.obs_sigma_m, noise.obs_diff_sigma_m)
         self._chain: dict[int, list] = {}  # actuator -> [valve, planned end, next send, segment end] of a long opening
@@ -179,12 +192,15 @@ class LoopBase:
     def _adjust_goal(self, **changes) -> None:
         self.config = replace(self.config, goal=self.config.goal.adjusted(**changes))
 
-    tolerance_m = property(lambda self: self.config.goal.tolerance_m,
-                           lambda self, v: self._adjust_goal(tolerance_m=v), doc="[m]")
-    margin_m = property(lambda self: self.config.goal.margin_m,
-                        lambda self, v: self._adjust_goal(margin_m=v), doc="[m]")
-    timeout_s = property(lambda self: self.config.goal.timeout_s,
-                         lambda self, v: self._adjust_goal(timeout_s=v), doc="[s]")
+    tolerance_m = property(
+        lambda self: self.config.goal.tolerance_m, lambda self, v: self._adjust_goal(tolerance_m=v), doc="[m]"
+    )
+    margin_m = property(
+        lambda self: self.config.goal.margin_m, lambda self, v: self._adjust_goal(margin_m=v), doc="[m]"
+    )
+    timeout_s = property(
+        lambda self: self.config.goal.timeout_s, lambda self, v: self._adjust_goal(timeout_s=v), doc="[s]"
+    )
 
     # --- public API ------------------------------------------------------------------------------
     def start(self, target_m, platform: int | None, now_s: float, estimate) -> StartResult:
@@ -209,8 +225,9 @@ class LoopBase:
             ``ik.position`` is then the closest one.
         """
         M = self.geo.n_modules
-        if platform is not None and (isinstance(platform, bool) or not isinstance(platform, (int, np.integer))
-                                     or not 1 <= platform <= M):
+        if platform is not None and (
+            isinstance(platform, bool) or not isinstance(platform, (int, np.integer)) or not 1 <= platform <= M
+        ):
             return StartResult(False, f"platform {platform!r} outside 1..{M} (None = the tip)")
         target = np.asarray(target_m, float).reshape(-1)
         if target.size != 3 or not np.all(np.isfinite(target)):
@@ -296,8 +313,9 @@ class LoopBase:
                 if self._fuse(win.mean(), now_s - win.t0, now_s):
                     self._plan(now_s)
         if self.mode == Mode.MOVING and now_s - self.t0 > self.timeout_s:
-            self._finish(Mode.TIMEOUT, f"not within {self.tolerance_m * 1e3:.1f} mm after {self.timeout_s:.1f} s",
-                         close=True)
+            self._finish(
+                Mode.TIMEOUT, f"not within {self.tolerance_m * 1e3:.1f} mm after {self.timeout_s:.1f} s", close=True
+            )
         return self.status()
 
     def stop(self, reason: str = "stopped") -> MoveStatus:
@@ -320,8 +338,9 @@ class LoopBase:
             elapsed = (self.t_end if self.t_end is not None else self.now) - self.t0
         else:
             elapsed = 0.0
-        return MoveStatus(self.mode, self.error_m, self.n_pulses, max(0.0, elapsed), self.reason, self.iterations,
-                          self.suspect)
+        return MoveStatus(
+            self.mode, self.error_m, self.n_pulses, max(0.0, elapsed), self.reason, self.iterations, self.suspect
+        )
 
     # --- the estimate ---------------------------------------------------------------------------
     @property
@@ -330,12 +349,21 @@ class LoopBase:
         return self.model.lengths() + self.mismatch.x
 
     # the mismatch filter's state under the loop's names (b, P; tests and tools read and set them)
-    bias = property(lambda self: self.mismatch.x, lambda self, v: setattr(self.mismatch, "x", v),
-                    doc="The mismatch b = l - L_model, (N,) [m].")
-    bias_cov = property(lambda self: self.mismatch.P, lambda self, v: setattr(self.mismatch, "P", v),
-                        doc="Its covariance P, (N, N) [m^2].")
-    bias_t = property(lambda self: self.mismatch.t, lambda self, v: setattr(self.mismatch, "t", v),
-                      doc="When it was last updated [s].")
+    bias = property(
+        lambda self: self.mismatch.x,
+        lambda self, v: setattr(self.mismatch, "x", v),
+        doc="The mismatch b = l - L_model, (N,) [m].",
+    )
+    bias_cov = property(
+        lambda self: self.mismatch.P,
+        lambda self, v: setattr(self.mismatch, "P", v),
+        doc="Its covariance P, (N, N) [m^2].",
+    )
+    bias_t = property(
+        lambda self: self.mismatch.t,
+        lambda self, v: setattr(self.mismatch, "t", v),
+        doc="When it was last updated [s].",
+    )
     _bias_unknown = property(lambda self: self.mismatch.unknown)
 
     @property
@@ -466,13 +494,18 @@ class LoopBase:
             seg = min(remaining, timing.pulse_max_s)
             unrun = max(0.0, seg_end - t_sent)  # the running pulse is cut short by the new one
             if remaining < timing.min_pulse_s or (
-                    valve == Valve.INFLATE and seg - unrun > self.budget.room_s()[j] - margin):
+                valve == Valve.INFLATE and seg - unrun > self.budget.room_s()[j] - margin
+            ):
                 del self._chain[j]  # done (or the fill budget ends it: the running pulse finishes)
                 continue
             res = self._send(j, valve, seg, now_s)
             if not getattr(res, "ok", False):
-                self._finish(Mode.FAILED, f"device refused a chained pulse on actuator {self.checks.name(j)}: "
-                             f"{getattr(res, 'reason', '') or 'refused'}", close=True)
+                self._finish(
+                    Mode.FAILED,
+                    f"device refused a chained pulse on actuator {self.checks.name(j)}: "
+                    f"{getattr(res, 'reason', '') or 'refused'}",
+                    close=True,
+                )
                 return
             self.budget.add(j, valve, -unrun)
             if remaining > seg + 1e-9:

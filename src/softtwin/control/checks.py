@@ -44,8 +44,17 @@ class SensorChecks:
         :class:`softtwin.control.config.Safety`.
     """
 
-    def __init__(self, geo: kin.Geometry, model: ActuatorModel, lo_m, hi_physical_m, *, implausible_m: float,
-                 jump_max_m: float, frozen_bend_m: float):
+    def __init__(
+        self,
+        geo: kin.Geometry,
+        model: ActuatorModel,
+        lo_m,
+        hi_physical_m,
+        *,
+        implausible_m: float,
+        jump_max_m: float,
+        frozen_bend_m: float,
+    ):
         self.geo = geo
         self.model = model
         self.lo = np.asarray(lo_m, float)
@@ -89,10 +98,12 @@ class SensorChecks:
         high = L > self.hi_physical + self.implausible_m
         if low.any() or high.any():
             j = int(np.flatnonzero(low | high)[0])
-            return (f"sensor implausible: actuator {self.name(j)} observed "
-                    f"{L[j] * 1e3:.1f} mm long, outside what it can be "
-                    f"({(min(rest[j], self.lo[j]) - self.implausible_m) * 1e3:.1f}.."
-                    f"{(self.hi_physical[j] + self.implausible_m) * 1e3:.1f} mm)")
+            return (
+                f"sensor implausible: actuator {self.name(j)} observed "
+                f"{L[j] * 1e3:.1f} mm long, outside what it can be "
+                f"({(min(rest[j], self.lo[j]) - self.implausible_m) * 1e3:.1f}.."
+                f"{(self.hi_physical[j] + self.implausible_m) * 1e3:.1f} mm)"
+            )
         return ""
 
     def predicted_imu(self) -> tuple[np.ndarray, np.ndarray]:
@@ -136,8 +147,11 @@ class SensorChecks:
         moved = np.maximum(np.abs(roll_hat - rh0), np.abs(pitch_hat - ph0))  # (M,) [rad]
         for i in np.flatnonzero(~changed):
             if moved[i] >= self.frozen_bend_m / self.geo.radius[i]:
-                return Fault(f"sensor frozen: IMU {i + 1} gave the same reading while the pulses should have "
-                             f"moved it by {np.degrees(moved[i]):.1f} degrees", ("imu", i + 1))
+                return Fault(
+                    f"sensor frozen: IMU {i + 1} gave the same reading while the pulses should have "
+                    f"moved it by {np.degrees(moved[i]):.1f} degrees",
+                    ("imu", i + 1),
+                )
         return None
 
     def inconsistent(self, y: np.ndarray, commanded_m: np.ndarray) -> Fault | None:
@@ -156,6 +170,8 @@ class SensorChecks:
         if not np.any(np.abs(y) > allowed):
             return None
         j = int(np.argmax(np.abs(y) - allowed))
-        return Fault(f"sensor inconsistent with the model: actuator {self.name(j)} "
-                     f"observed {y[j] * 1e3:+.1f} mm from where the commanded pulses put it",
-                     ("module", int(self.module_of[j]) + 1))
+        return Fault(
+            f"sensor inconsistent with the model: actuator {self.name(j)} "
+            f"observed {y[j] * 1e3:+.1f} mm from where the commanded pulses put it",
+            ("module", int(self.module_of[j]) + 1),
+        )

@@ -68,9 +68,16 @@ class Goal:
         margin = self.tolerance_m / 2 if self.margin_m is None else float(self.margin_m)
         if not 0 <= margin < self.tolerance_m:
             raise ValueError(f"margin_m must be in [0, tolerance_m), got {margin}")
-        _set(self, tolerance_m=float(self.tolerance_m), margin_m=margin, timeout_s=float(self.timeout_s),
-             max_iterations=int(self.max_iterations), confidence=float(self.confidence),
-             max_extra_windows=int(self.max_extra_windows), hold=bool(self.hold))
+        _set(
+            self,
+            tolerance_m=float(self.tolerance_m),
+            margin_m=margin,
+            timeout_s=float(self.timeout_s),
+            max_iterations=int(self.max_iterations),
+            confidence=float(self.confidence),
+            max_extra_windows=int(self.max_extra_windows),
+            hold=bool(self.hold),
+        )
 
     @property
     def accept_m(self) -> float:
@@ -121,9 +128,15 @@ class Timing:
 
     def __post_init__(self):
         pulse_max = float(self.pulse_max_s)
-        _set(self, pulse_max_s=pulse_max, max_total_s=max(float(self.max_total_s), pulse_max),
-             lag_s=float(self.lag_s), window_s=float(self.window_s), aim_horizon_s=float(self.aim_horizon_s),
-             min_pulse_s=float(self.min_pulse_s))
+        _set(
+            self,
+            pulse_max_s=pulse_max,
+            max_total_s=max(float(self.max_total_s), pulse_max),
+            lag_s=float(self.lag_s),
+            window_s=float(self.window_s),
+            aim_horizon_s=float(self.aim_horizon_s),
+            min_pulse_s=float(self.min_pulse_s),
+        )
 
 
 @dataclass(frozen=True)
@@ -167,8 +180,9 @@ class Noise:
 
     def __post_init__(self):
         if not (float(self.obs_sigma_m) > 0 and float(self.obs_diff_sigma_m) > 0):
-            raise ValueError(f"obs_sigma_m and obs_diff_sigma_m must be > 0, got {self.obs_sigma_m}, "
-                             f"{self.obs_diff_sigma_m}")
+            raise ValueError(
+                f"obs_sigma_m and obs_diff_sigma_m must be > 0, got {self.obs_sigma_m}, {self.obs_diff_sigma_m}"
+            )
         _set(self, **{f.name: float(getattr(self, f.name)) for f in fields(self)})
 
 
@@ -256,9 +270,14 @@ class Reach:
 
     def __post_init__(self):
         room = float(self.limit_room_m)
-        _set(self, limit_room_m=room, limit_room_max_m=max(float(self.limit_room_max_m), room),
-             floor_margin_m=float(self.floor_margin_m), deadband_m=float(self.deadband_m),
-             pin_held=bool(self.pin_held))
+        _set(
+            self,
+            limit_room_m=room,
+            limit_room_max_m=max(float(self.limit_room_max_m), room),
+            floor_margin_m=float(self.floor_margin_m),
+            deadband_m=float(self.deadband_m),
+            pin_held=bool(self.pin_held),
+        )
 
 
 _GROUPS = {"goal": Goal, "timing": Timing, "noise": Noise, "safety": Safety, "reach": Reach}
@@ -318,10 +337,11 @@ class LoopConfig:
             for k in unknown:
                 near = difflib.get_close_matches(k, allowed, n=1)
                 hints.append(f"{k!r}" + (f" (did you mean {near[0]!r}?)" if near else ""))
-            raise TypeError(f"{owner}() got unexpected keyword argument(s) {', '.join(hints)}; "
-                            f"its tunables are {', '.join(sorted(allowed))}")
+            raise TypeError(
+                f"{owner}() got unexpected keyword argument(s) {', '.join(hints)}; "
+                f"its tunables are {', '.join(sorted(allowed))}"
+            )
         per: dict[str, dict[str, object]] = {group: {} for group in _GROUPS}
         for k, v in kw.items():
             per[KEYWORDS[k]][k] = v
         return cls(**{group: _GROUPS[group](**values) for group, values in per.items()})
-

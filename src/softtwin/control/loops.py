@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -56,14 +56,22 @@ class ClosedLoop(LoopBase):
     GAIN_Q = GainFilter.Q
     PIN_SLACK_M = Planner.PIN_SLACK_M
 
-    def __init__(self, robot: Robot, device: Device, *,
-                 params: ActuatorParams | Sequence[ActuatorParams] | None = None, clock=None, **tunables):
+    def __init__(
+        self,
+        robot: Robot,
+        device: Device,
+        *,
+        params: ActuatorParams | Sequence[ActuatorParams] | None = None,
+        clock=None,
+        **tunables,
+    ):
         super().__init__(robot, device, LoopConfig.from_keywords(type(self).__name__, **tunables), params, clock)
         N = self.geo.n_actuators
         cfg = self.config
         self.gains = GainFilter(N, cfg.noise.gain_sigma_unknown)  # learned per actuator, kept across moves
-        self.planner = Planner(self.geo, self.limits, self.model, self.mismatch, self.gains,
-                               cfg.timing, cfg.noise, cfg.safety, cfg.reach)
+        self.planner = Planner(
+            self.geo, self.limits, self.model, self.mismatch, self.gains, cfg.timing, cfg.noise, cfg.safety, cfg.reach
+        )
         self._pending_change = np.zeros(N)  # model change commanded since the last observation [m]
         self._pending_valve = np.zeros(N, int)
         self._reset_move()
@@ -146,8 +154,11 @@ class ClosedLoop(LoopBase):
             return
         goal = self.config.goal
         if self.iterations >= goal.max_iterations:
-            self._finish(Mode.TIMEOUT, f"iteration cap ({goal.max_iterations}) reached at {self.error_m * 1e3:.1f} mm",
-                         close=True)
+            self._finish(
+                Mode.TIMEOUT,
+                f"iteration cap ({goal.max_iterations}) reached at {self.error_m * 1e3:.1f} mm",
+                close=True,
+            )
             return
         lengths = self._target_lengths(l_hat)
         if lengths is None:
@@ -205,8 +216,7 @@ class ClosedLoop(LoopBase):
                 return None
         self._errors.append(self.error_m)
         stalled = len(self._errors) >= 4 and self._errors[-1] > 0.8 * self._errors[-4]
-        if (stalled and self.error_m > accept and self.config.reach.pin_held and self._capped.any()
-                and not self._pinned):
+        if stalled and self.error_m > accept and self.config.reach.pin_held and self._capped.any() and not self._pinned:
             # held back by the safety bound at a limit: pin the actuators it holds where they
             # are and let the others make up for them (with redundancy they often can)
             self.planner.pin(l_hat)
@@ -215,11 +225,18 @@ class ClosedLoop(LoopBase):
             stalled = False
         if stalled:
             if self.error_m <= self.tolerance_m:
-                self._finish(Mode.REACHED, f"within tolerance ({self.error_m * 1e3:.1f} mm); closer is held back "
-                             "by the length limits or the vent floors", close=False)
+                self._finish(
+                    Mode.REACHED,
+                    f"within tolerance ({self.error_m * 1e3:.1f} mm); closer is held back "
+                    "by the length limits or the vent floors",
+                    close=False,
+                )
             else:
-                self._finish(Mode.FAILED, f"not converging: {self.error_m * 1e3:.1f} mm after {self.iterations} "
-                             "cycles", close=True)
+                self._finish(
+                    Mode.FAILED,
+                    f"not converging: {self.error_m * 1e3:.1f} mm after {self.iterations} cycles",
+                    close=True,
+                )
             return None
         return ik.lengths
 
@@ -237,13 +254,18 @@ class ClosedLoop(LoopBase):
         if over.any():
             j = int(np.flatnonzero(over)[0])
             if self.error_m <= self.tolerance_m and self._pinned:
-                self._finish(Mode.REACHED, f"within tolerance ({self.error_m * 1e3:.1f} mm); closer is held back by "
-                             "the length limits and the fill limit", close=False)
+                self._finish(
+                    Mode.REACHED,
+                    f"within tolerance ({self.error_m * 1e3:.1f} mm); closer is held back by "
+                    "the length limits and the fill limit",
+                    close=False,
+                )
                 return
             self._finish(
                 Mode.FAILED,
                 f"fill limit: actuator {self.checks.name(j)} has "
-                f"{self.budget.fill_s[j]:.2f} s of cumulative inflation (firmware limit {self.budget.fill_max_s:.1f} s); "
+                f"{self.budget.fill_s[j]:.2f} s of cumulative inflation (firmware limit {self.budget.fill_max_s:.1f} "
+                "s); "
                 "vent it to recover",
                 close=True,
             )
@@ -253,8 +275,11 @@ class ClosedLoop(LoopBase):
         elif self.error_m <= self.tolerance_m:
             self._finish(Mode.REACHED, "within tolerance; no correction left above the valve resolution", close=False)
         else:
-            self._finish(Mode.FAILED, f"no pulse within the limits can reduce the error ({self.error_m * 1e3:.1f} mm)",
-                         close=True)
+            self._finish(
+                Mode.FAILED,
+                f"no pulse within the limits can reduce the error ({self.error_m * 1e3:.1f} mm)",
+                close=True,
+            )
 
     def _send_pulses(self, now_s: float, valve: np.ndarray, T: np.ndarray) -> None:
         """Open the valves (N,) for T (N,) [s] and predict what that does to the mismatch."""
@@ -327,21 +352,46 @@ class PIDLoop(LoopBase):
     """
 
     #: The tunables the PID uses (a subset of :class:`ClosedLoop`'s).
-    TUNABLES = frozenset({
-        "tolerance_m", "margin_m", "timeout_s", "max_iterations",  # Goal
-        "pulse_max_s", "lag_s", "window_s", "min_pulse_s",  # Timing
-        "obs_sigma_m", "obs_diff_sigma_m", "rest_band_m",  # Noise
-        "fill_max_s", "fill_margin_s", "limit_margin_m", "implausible_m", "jump_max_m", "frozen_bend_m",  # Safety
-        "deadband_m",  # Reach
-    })
+    TUNABLES = frozenset(
+        {
+            "tolerance_m",
+            "margin_m",
+            "timeout_s",
+            "max_iterations",  # Goal
+            "pulse_max_s",
+            "lag_s",
+            "window_s",
+            "min_pulse_s",  # Timing
+            "obs_sigma_m",
+            "obs_diff_sigma_m",
+            "rest_band_m",  # Noise
+            "fill_max_s",
+            "fill_margin_s",
+            "limit_margin_m",
+            "implausible_m",
+            "jump_max_m",
+            "frozen_bend_m",  # Safety
+            "deadband_m",  # Reach
+        }
+    )
 
-    def __init__(self, robot: Robot, device: Device, *, kp: float = 1.0, ki: float = 0.2, kd: float = 0.0,
-                 rate_in_m_s: float = 15.5e-3, max_iterations: int = 20,
-                 params: ActuatorParams | Sequence[ActuatorParams] | None = None, clock=None, **tunables):
+    def __init__(
+        self,
+        robot: Robot,
+        device: Device,
+        *,
+        kp: float = 1.0,
+        ki: float = 0.2,
+        kd: float = 0.0,
+        rate_in_m_s: float = 15.5e-3,
+        max_iterations: int = 20,
+        params: ActuatorParams | Sequence[ActuatorParams] | None = None,
+        clock=None,
+        **tunables,
+    ):
         tunables.setdefault("margin_m", 0.0)
         tunables.setdefault("implausible_m", 1.0)  # the paper's loop had no plausibility check
-        config = LoopConfig.from_keywords(type(self).__name__, self.TUNABLES, max_iterations=max_iterations,
-                                          **tunables)
+        config = LoopConfig.from_keywords(type(self).__name__, self.TUNABLES, max_iterations=max_iterations, **tunables)
         super().__init__(robot, device, config, params, clock)
         self.kp, self.ki, self.kd = kp, ki, kd
         self.rate_in = rate_in_m_s
@@ -357,7 +407,7 @@ class PIDLoop(LoopBase):
         """The PID uses the window's mean observation as it is (no model, no filter)."""
         m, N = self.mismatch, self.geo.n_actuators
         m.x = np.asarray(residual, float).copy()
-        m.P = np.eye(N) * self.config.noise.obs_sigma_m ** 2
+        m.P = np.eye(N) * self.config.noise.obs_sigma_m**2
         m.unknown = np.zeros(N, bool)
         m.t = now_s
         return True
@@ -370,12 +420,15 @@ class PIDLoop(LoopBase):
             self._finish(Mode.REACHED, "", close=False)
             return
         if self.iterations >= goal.max_iterations:
-            self._finish(Mode.TIMEOUT, f"iteration cap ({goal.max_iterations}) reached at {self.error_m * 1e3:.1f} mm",
-                         close=True)
+            self._finish(
+                Mode.TIMEOUT,
+                f"iteration cap ({goal.max_iterations}) reached at {self.error_m * 1e3:.1f} mm",
+                close=True,
+            )
             return
         ik = solve_target(self.geo, self.target, self.platform, np.clip(l_obs, self.lo, self.hi))
         e = np.clip(ik.lengths, self.lo, self.hi) - l_obs
-        e[self.n_free:] = 0.0
+        e[self.n_free :] = 0.0
         self._integral += e
         d = np.zeros_like(e) if self._prev is None else e - self._prev
         self._prev = e

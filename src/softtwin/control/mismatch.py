@@ -51,8 +51,7 @@ def observation_covariance(geo: kin.Geometry, sigma_m: float, diff_sigma_m: floa
         U = U[:, sv > 1e-9 * sv[0]]
         Pi = U @ U.T  # projection onto what the sensors see
         one = np.full((n, n), 1.0 / n)  # projection onto the common mode
-        R[a:b, a:b] = (sigma_m ** 2 * n * one + diff_sigma_m ** 2 * (Pi - one)
-                       + sigma_m ** 2 * (np.eye(n) - Pi))
+        R[a:b, a:b] = sigma_m**2 * n * one + diff_sigma_m**2 * (Pi - one) + sigma_m**2 * (np.eye(n) - Pi)
     return R
 
 
@@ -120,7 +119,7 @@ class MismatchFilter:
         P[mask, :] = 0.0
         P[:, mask] = 0.0
         sub = np.ix_(mask, mask)
-        P[sub] = 1.5 ** 2 * R[sub] + np.diag(z[mask] ** 2)
+        P[sub] = 1.5**2 * R[sub] + np.diag(z[mask] ** 2)
         self.unknown &= ~mask
         self.t = -math.inf
 
@@ -153,7 +152,7 @@ class MismatchFilter:
             The mismatch's process noise.
         """
         if math.isfinite(self.t):
-            self.P[np.diag_indices_from(self.P)] += drift_sigma_m ** 2 * max(0.0, now_s - self.t)  # P += q dt I
+            self.P[np.diag_indices_from(self.P)] += drift_sigma_m**2 * max(0.0, now_s - self.t)  # P += q dt I
 
     def update(self, z: np.ndarray, R: np.ndarray, now_s: float) -> None:
         """Fuse a window's mean residual z (N,) [m] of covariance R (N, N) [m^2] (Joseph form).
@@ -201,12 +200,12 @@ class GainFilter:
     """
 
     #: Process noise per update (a gain drifts, and depends on the pulse's size).
-    Q = 0.015 ** 2
+    Q = 0.015**2
 
     def __init__(self, n: int, sigma0: float):
         self.g = np.ones((2, n))
         self.known = np.zeros((2, n), bool)
-        self.V = np.full((2, n), sigma0 ** 2)
+        self.V = np.full((2, n), sigma0**2)
 
     @staticmethod
     def row(valve: int) -> int:

@@ -149,8 +149,18 @@ class Planner:
     #: An actuator pinned where the safety bound held it back may still go this far [m].
     PIN_SLACK_M = 0.1e-3
 
-    def __init__(self, geo: kin.Geometry, limits: Limits, model: ActuatorModel, mismatch: MismatchFilter,
-                 gains: GainFilter, timing: Timing, noise: Noise, safety: Safety, reach: Reach):
+    def __init__(
+        self,
+        geo: kin.Geometry,
+        limits: Limits,
+        model: ActuatorModel,
+        mismatch: MismatchFilter,
+        gains: GainFilter,
+        timing: Timing,
+        noise: Noise,
+        safety: Safety,
+        reach: Reach,
+    ):
         self.geo, self.limits, self.model, self.mismatch, self.gains = geo, limits, model, mismatch, gains
         self.timing, self.noise, self.safety, self.reach = timing, noise, safety, reach
         # room inside the limits only for modules of 3 actuators: with more, lengths have a mode
@@ -245,8 +255,11 @@ class Planner:
             lo = np.maximum(lo_b, np.minimum(floor + margin, start))
             if np.any(lo > hi_b):
                 continue
-            geo = boxed(self.geo, lo, hi_b) if (room > 0 or np.any(lo > lim.lo_cmd + 1e-9)
-                                                or np.any(hi_b < lim.hi_cmd - 1e-9)) else lim.geo_ik
+            geo = (
+                boxed(self.geo, lo, hi_b)
+                if (room > 0 or np.any(lo > lim.lo_cmd + 1e-9) or np.any(hi_b < lim.hi_cmd - 1e-9))
+                else lim.geo_ik
+            )
             s0 = np.clip(start, lo, hi_b)
             ik = solve_target(geo, target, platform, s0)
             if ik.residual <= (accept_room if room > 0 else accept):
@@ -345,7 +358,7 @@ class Planner:
         known = self.gains.known_for(valve)
         sg = np.where(known, max(noise.gain_sigma, noise.limit_gain_sigma), noise.gain_sigma_unknown)
         var = self.mismatch.var
-        P = np.where(np.isfinite(var), var, noise.obs_sigma_m ** 2)
+        P = np.where(np.isfinite(var), var, noise.obs_sigma_m**2)
         fill, vent = valve == Valve.INFLATE, valve == Valve.VENT
         allow = self.safety.bias_allow_m
         k = self.safety.limit_sigmas
@@ -373,18 +386,24 @@ class Planner:
             # than the table: the commands alone take it less far; a constant sensor offset
             # does not change the gain, which is learned from changes)
             model_top = rest + g_model * (sim["free_end"] + up - rest)
-            top = np.maximum(sim["free_end"] + b + gb * up + np.sqrt(k * k * P + (2.0 * sg * gb * up) ** 2),
-                             model_top - allow)
-            bottom = np.minimum(sim["free_end"] + b + gb * down - np.sqrt(k * k * P + (2.0 * sg * gb * down) ** 2),
-                                sim["free_end"] + down + allow)
+            top = np.maximum(
+                sim["free_end"] + b + gb * up + np.sqrt(k * k * P + (2.0 * sg * gb * up) ** 2), model_top - allow
+            )
+            bottom = np.minimum(
+                sim["free_end"] + b + gb * down - np.sqrt(k * k * P + (2.0 * sg * gb * down) ** 2),
+                sim["free_end"] + down + allow,
+            )
             return np.where(fill, top - lim.hi, np.where(vent, lim.lo - bottom, -1.0))  # > 0: crosses
 
         target = goal.copy()
         T, sim = solve(target)
         # settled inside the limits (creep after the aim time), for fills near length_min / vents near max
         settled = b + sim["inf"]
-        shift = np.where(fill & (settled < lim.lo_cmd), lim.lo_cmd - settled,
-                         np.where(vent & (settled > lim.hi_cmd), lim.hi_cmd - settled, 0.0))
+        shift = np.where(
+            fill & (settled < lim.lo_cmd),
+            lim.lo_cmd - settled,
+            np.where(vent & (settled > lim.hi_cmd), lim.hi_cmd - settled, 0.0),
+        )
         if np.any(shift != 0):
             target = target + shift
             T, sim = solve(target)

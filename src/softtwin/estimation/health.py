@@ -134,8 +134,10 @@ class SensorHealth:
     # --- verdicts ------------------------------------------------------------------------------
     def ok_now(self) -> tuple[list, list]:
         """``(tof_ok, imu_ok)`` per module: the status is OK and the sensor is not marked frozen."""
-        return ([ok and f is None for ok, f in zip(self.tof_ok, self.tof_frozen)],
-                [ok and f is None for ok, f in zip(self.imu_ok, self.imu_frozen)])
+        return (
+            [ok and f is None for ok, f in zip(self.tof_ok, self.tof_frozen)],
+            [ok and f is None for ok, f in zip(self.imu_ok, self.imu_frozen)],
+        )
 
     def bad_modules(self, now_s: float) -> list[int]:
         """Modules (1-based) with a sensor not OK, marked frozen or stale at ``now_s``.
@@ -146,9 +148,13 @@ class SensorHealth:
             the time to judge freshness at (the clock of ``on_tof``/``on_imu``).
         """
         tof_ok, imu_ok = self.ok_now()
-        return [i + 1 for i in range(self.n)
-                if not (tof_ok[i] and imu_ok[i] and now_s - self.tof_t[i] < TOF_FRESH_S
-                        and now_s - self.imu_t[i] < IMU_FRESH_S)]
+        return [
+            i + 1
+            for i in range(self.n)
+            if not (
+                tof_ok[i] and imu_ok[i] and now_s - self.tof_t[i] < TOF_FRESH_S and now_s - self.imu_t[i] < IMU_FRESH_S
+            )
+        ]
 
     def all_ok(self, now_s: float) -> bool:
         """Every sensor OK, not frozen and fresh at ``now_s``.
@@ -178,9 +184,11 @@ class SensorHealth:
         msg = f"sensors invalid on module(s) {', '.join(map(str, bad))}"
         frozen = self.frozen()
         if frozen:
-            msg += (" (frozen: " + ", ".join(
-                f"{'IMU' if self.imu_frozen[i] is not None else 'TOF'} {i + 1}" for i in frozen)
-                + "; valid again when its reading changes)")
+            msg += (
+                " (frozen: "
+                + ", ".join(f"{'IMU' if self.imu_frozen[i] is not None else 'TOF'} {i + 1}" for i in frozen)
+                + "; valid again when its reading changes)"
+            )
         return msg
 
     def mark_frozen(self, suspect: tuple[str, int] | None) -> bool:

@@ -46,9 +46,9 @@ Fitted values: see :class:`ActuatorParams` and docs/twin.md (``softtwin calibrat
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from enum import IntEnum
-from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -145,11 +145,12 @@ class ActuatorParams:
             raise ValueError("actuator.dead_time_s and first_cycle_offset_mm must be >= 0")
         if self.rest_length_mm <= 0 or self.burst_length_mm <= self.rest_length_mm:
             raise ValueError(
-                f"actuator.burst_length_mm ({self.burst_length_mm}) must exceed rest_length_mm ({self.rest_length_mm}) > 0"
+                f"actuator.burst_length_mm ({self.burst_length_mm}) must exceed rest_length_mm "
+                f"({self.rest_length_mm}) > 0"
             )
 
     @classmethod
-    def from_table(cls, table: Mapping[str, float] | None) -> "ActuatorParams":
+    def from_table(cls, table: Mapping[str, float] | None) -> ActuatorParams:
         """From a robot TOML ``[actuator]`` table (missing keys take the defaults).
 
         Parameters
@@ -237,7 +238,7 @@ class PlantState:
     burst: np.ndarray
 
     @classmethod
-    def rest(cls, n: int) -> "PlantState":
+    def rest(cls, n: int) -> PlantState:
         """n actuators at rest: no air, no creep, no memory, none burst.
 
         Parameters
@@ -248,7 +249,7 @@ class PlantState:
         z = np.zeros(n)
         return cls(z.copy(), z.copy(), z.copy(), np.zeros(n, bool))
 
-    def copy(self) -> "PlantState":
+    def copy(self) -> PlantState:
         return PlantState(self.x_m.copy(), self.creep_m.copy(), self.memory_m.copy(), self.burst.copy())
 
 
@@ -378,7 +379,9 @@ class Plant:
         v = np.where(s.burst, Valve.VENT, v)
         floor = np.where(s.burst, 0.0, p.O * s.memory_m / p.S)
         # dy/dt = (S - y) / tau_in, (s - y) / tau_out or 0; dc/dt = (k y - c) / tau_creep
-        dy = np.where(v == Valve.INFLATE, (p.S - s.x_m) / p.tin, np.where(v == Valve.VENT, (floor - s.x_m) / p.tout, 0.0))
+        dy = np.where(
+            v == Valve.INFLATE, (p.S - s.x_m) / p.tin, np.where(v == Valve.VENT, (floor - s.x_m) / p.tout, 0.0)
+        )
         dc = (p.k * s.x_m - s.creep_m) / p.tc
         return dy - dc
 
@@ -647,7 +650,9 @@ def pulse_for_elongation(
     return Pulse(Valve.VENT, float(dur), float(to_len(x_end)), reachable)
 
 
-def linear_model_mm(cumulative_inflation_s: np.ndarray, rest_mm: float = 47.0, mm_per_s: float = 31.0 / 2.0) -> np.ndarray:
+def linear_model_mm(
+    cumulative_inflation_s: np.ndarray, rest_mm: float = 47.0, mm_per_s: float = 31.0 / 2.0
+) -> np.ndarray:
     """The upstream simulator's static model: L = 47 mm + 31 mm per 2000 ms of cumulative inflation.
 
     Parameters

@@ -253,13 +253,15 @@ def parse_target_frame(frame_id: str, names: FrameNames, n_modules: int) -> int 
     """
     f = frame_id.strip().lstrip("/")
     prefix = names.ns + "/"
-    local = f[len(prefix):] if f.startswith(prefix) else f
+    local = f[len(prefix) :] if f.startswith(prefix) else f
     if local in ("", "tip"):
         return None
     m = re.fullmatch(r"platform_(\d+)", local)
     if not m:
-        raise ValueError(f"target frame_id {frame_id!r}: expected {names.platform(1)!r}..."
-                         f"{names.platform(n_modules)!r} or {names.tip!r}")
+        raise ValueError(
+            f"target frame_id {frame_id!r}: expected {names.platform(1)!r}..."
+            f"{names.platform(n_modules)!r} or {names.tip!r}"
+        )
     i = int(m.group(1))
     if not 1 <= i <= n_modules:
         raise ValueError(f"target frame_id {frame_id!r}: platform {i} outside 1..{n_modules}")
@@ -299,5 +301,4 @@ def pose_from_state(robot: Robot, positions_m, normals, lengths_m, tip_m) -> kin
     for i in range(1, M):
         p_lo[i] = P[i - 1] + robot.modules[i - 1].platform_height * R_up[i - 1][:, 2]
         R_lo[i] = R_up[i - 1]
-    return kin.Pose(p_lo, R_lo, P, R_up, np.asarray(tip_m, float).reshape(3),
-                    np.asarray(lengths_m, float).reshape(-1))
+    return kin.Pose(p_lo, R_lo, P, R_up, np.asarray(tip_m, float).reshape(3), np.asarray(lengths_m, float).reshape(-1))

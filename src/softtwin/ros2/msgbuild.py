@@ -77,14 +77,21 @@ PACKAGE_XML = """\
 """
 
 #: (library name, sources (relative to the generation folder), libraries it links)
-_DEPS_C = ["geometry_msgs__rosidl_generator_c", "std_msgs__rosidl_generator_c",
-           "builtin_interfaces__rosidl_generator_c", "rosidl_runtime_c", "rcutils"]
+_DEPS_C = [
+    "geometry_msgs__rosidl_generator_c",
+    "std_msgs__rosidl_generator_c",
+    "builtin_interfaces__rosidl_generator_c",
+    "rosidl_runtime_c",
+    "rcutils",
+]
 
 
 def is_available() -> bool:
     """Whether ``tf2_msgs.msg.TFMessage`` imports with a usable type support."""
-    code = ("from tf2_msgs.msg import TFMessage; TFMessage.__class__.__import_type_support__(); "
-            "import sys; sys.exit(0 if TFMessage.__class__._TYPE_SUPPORT is not None else 1)")
+    code = (
+        "from tf2_msgs.msg import TFMessage; TFMessage.__class__.__import_type_support__(); "
+        "import sys; sys.exit(0 if TFMessage.__class__._TYPE_SUPPORT is not None else 1)"
+    )
     return subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
 
 
@@ -117,8 +124,16 @@ def _layout_headers(gen: Path, inc: Path) -> None:
             shutil.copy2(h, dst)
 
 
-def _compile(out: Path, sources: list[Path], libs: list[str], includes: list[Path],
-             lib_dirs: list[Path], rpath: str, cxx: bool, strict: bool = True) -> None:
+def _compile(
+    out: Path,
+    sources: list[Path],
+    libs: list[str],
+    includes: list[Path],
+    lib_dirs: list[Path],
+    rpath: str,
+    cxx: bool,
+    strict: bool = True,
+) -> None:
     compiler = os.environ.get("CXX", "g++") if cxx else os.environ.get("CC", "gcc")
     cmd = [compiler, "-shared", "-fPIC", "-O2", "-w", "-o", str(out)]
     cmd += [f"-I{p}" for p in includes]
@@ -171,21 +186,47 @@ def build_wheel(wheel_dir: Path, prefix: Path | None = None) -> Path:
         lib_dirs = [lib, prefix / "lib"]
         rp = "$ORIGIN"
         jobs = [
-            (lib / "libtf2_msgs__rosidl_generator_c.so",
-             sorted((gen / "c" / "msg" / "detail").glob("*.c")), _DEPS_C, rp, False),
-            (lib / "libtf2_msgs__rosidl_typesupport_introspection_c.so",
-             sorted((gen / "typesupport_introspection_c").rglob("*.c")),
-             ["tf2_msgs__rosidl_generator_c", "geometry_msgs__rosidl_typesupport_introspection_c",
-              "rosidl_typesupport_introspection_c"] + _DEPS_C,
-             rp, False),
-            (lib / "libtf2_msgs__rosidl_typesupport_fastrtps_c.so",
-             sorted((gen / "typesupport_fastrtps_c").rglob("*.cpp")),
-             ["tf2_msgs__rosidl_generator_c", "geometry_msgs__rosidl_typesupport_fastrtps_c",
-              "rosidl_typesupport_fastrtps_c",
-              "rosidl_typesupport_fastrtps_cpp", "fastcdr", "rmw"] + _DEPS_C, rp, True),
-            (lib / "libtf2_msgs__rosidl_typesupport_c.so",
-             sorted((gen / "typesupport_c").rglob("*.cpp")),
-             ["tf2_msgs__rosidl_generator_c", "rosidl_typesupport_c"] + _DEPS_C, rp, True),
+            (
+                lib / "libtf2_msgs__rosidl_generator_c.so",
+                sorted((gen / "c" / "msg" / "detail").glob("*.c")),
+                _DEPS_C,
+                rp,
+                False,
+            ),
+            (
+                lib / "libtf2_msgs__rosidl_typesupport_introspection_c.so",
+                sorted((gen / "typesupport_introspection_c").rglob("*.c")),
+                [
+                    "tf2_msgs__rosidl_generator_c",
+                    "geometry_msgs__rosidl_typesupport_introspection_c",
+                    "rosidl_typesupport_introspection_c",
+                ]
+                + _DEPS_C,
+                rp,
+                False,
+            ),
+            (
+                lib / "libtf2_msgs__rosidl_typesupport_fastrtps_c.so",
+                sorted((gen / "typesupport_fastrtps_c").rglob("*.cpp")),
+                [
+                    "tf2_msgs__rosidl_generator_c",
+                    "geometry_msgs__rosidl_typesupport_fastrtps_c",
+                    "rosidl_typesupport_fastrtps_c",
+                    "rosidl_typesupport_fastrtps_cpp",
+                    "fastcdr",
+                    "rmw",
+                ]
+                + _DEPS_C,
+                rp,
+                True,
+            ),
+            (
+                lib / "libtf2_msgs__rosidl_typesupport_c.so",
+                sorted((gen / "typesupport_c").rglob("*.cpp")),
+                ["tf2_msgs__rosidl_generator_c", "rosidl_typesupport_c"] + _DEPS_C,
+                rp,
+                True,
+            ),
         ]
         # the generator_c library must exist before the others link against it
         first, rest = jobs[0], jobs[1:]
@@ -193,15 +234,33 @@ def build_wheel(wheel_dir: Path, prefix: Path | None = None) -> Path:
         with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
             for job in [pool.submit(_compile, o, s, libs, includes, lib_dirs, r, x) for o, s, libs, r, x in rest]:
                 job.result()
-        _compile(lib / "libtf2_msgs__rosidl_generator_py.so", [gen / "py" / "msg" / "_tf_message_s.c"],
-                 ["tf2_msgs__rosidl_generator_c", "geometry_msgs__rosidl_generator_py"] + _DEPS_C,
-                 includes, lib_dirs, rp, False, strict=False)
+        _compile(
+            lib / "libtf2_msgs__rosidl_generator_py.so",
+            [gen / "py" / "msg" / "_tf_message_s.c"],
+            ["tf2_msgs__rosidl_generator_c", "geometry_msgs__rosidl_generator_py"] + _DEPS_C,
+            includes,
+            lib_dirs,
+            rp,
+            False,
+            strict=False,
+        )
         # the Python extension lives in site-packages/tf2_msgs: <prefix>/lib is ../../..
-        _compile(py_dir / "tf2_msgs_s__rosidl_typesupport_c.so",
-                 [gen / "py" / "_tf2_msgs_s.ep.rosidl_typesupport_c.c"],
-                 ["tf2_msgs__rosidl_generator_py", "tf2_msgs__rosidl_typesupport_c", "tf2_msgs__rosidl_generator_c",
-                  "rosidl_typesupport_c"] + _DEPS_C,
-                 includes, lib_dirs, "$ORIGIN/../../..", False, strict=False)
+        _compile(
+            py_dir / "tf2_msgs_s__rosidl_typesupport_c.so",
+            [gen / "py" / "_tf2_msgs_s.ep.rosidl_typesupport_c.c"],
+            [
+                "tf2_msgs__rosidl_generator_py",
+                "tf2_msgs__rosidl_typesupport_c",
+                "tf2_msgs__rosidl_generator_c",
+                "rosidl_typesupport_c",
+            ]
+            + _DEPS_C,
+            includes,
+            lib_dirs,
+            "$ORIGIN/../../..",
+            False,
+            strict=False,
+        )
         (py_dir / "__init__.py").write_text("")
         (py_dir / "msg").mkdir()
         for f in (gen / "py" / "msg").glob("*.py"):
@@ -244,8 +303,7 @@ def _write_wheel(path: Path, files: dict[str, bytes], tag: str, plat: str) -> No
         "Requires-Dist: ros-geometry-msgs\n"
     ).encode()
     files[f"{info}/WHEEL"] = (
-        "Wheel-Version: 1.0\nGenerator: softtwin.ros2.msgbuild\nRoot-Is-Purelib: false\n"
-        f"Tag: {tag}-{tag}-{plat}\n"
+        f"Wheel-Version: 1.0\nGenerator: softtwin.ros2.msgbuild\nRoot-Is-Purelib: false\nTag: {tag}-{tag}-{plat}\n"
     ).encode()
     files[f"{info}/top_level.txt"] = f"{PACKAGE}\n".encode()
     record = io.StringIO()
@@ -283,8 +341,10 @@ def main(argv: list[str] | None = None) -> int:
         wheel = build_wheel(args.wheel_dir or Path(tmp))
         print(f"built {wheel}")
         if not args.no_install:
-            subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps",
-                            "--force-reinstall", str(wheel)], check=True)
+            subprocess.run(
+                [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--force-reinstall", str(wheel)],
+                check=True,
+            )
             if not is_available():
                 print("tf2_msgs was installed but does not import", file=sys.stderr)
                 return 1

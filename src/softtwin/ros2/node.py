@@ -56,10 +56,18 @@ __all__ = ["BridgeNode", "TF_QOS", "TF_STATIC_QOS"]
 log = logging.getLogger("softtwin.ros2")
 
 #: QoS of tf2's broadcasters (``tf2_ros.TransformBroadcaster`` / ``StaticTransformBroadcaster``).
-TF_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                    durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
-TF_STATIC_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                           durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
+TF_QOS = QoSProfile(
+    depth=100,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+    history=HistoryPolicy.KEEP_LAST,
+)
+TF_STATIC_QOS = QoSProfile(
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    history=HistoryPolicy.KEEP_LAST,
+)
 
 #: VL53L0X-class time-of-flight sensor: 25 deg cone, 5 mm .. 2 m.
 TOF_FIELD_OF_VIEW_RAD = math.radians(25.0)
@@ -94,9 +102,15 @@ class BridgeNode(Node):
     base_xyz_m : sequence of 3 floats [m]
     """
 
-    def __init__(self, source: Source, namespace: str, rate_hz: float = 30.0,
-                 world_frame: str | None = None, parent_frame: str | None = None,
-                 base_xyz_m=(0.0, 0.0, 0.0)) -> None:
+    def __init__(
+        self,
+        source: Source,
+        namespace: str,
+        rate_hz: float = 30.0,
+        world_frame: str | None = None,
+        parent_frame: str | None = None,
+        base_xyz_m=(0.0, 0.0, 0.0),
+    ) -> None:
         ns = cv.sanitize_namespace(namespace)
         super().__init__("softtwin_bridge", namespace=ns)
         if not 1.0 <= rate_hz <= 200.0:
@@ -110,7 +124,8 @@ class BridgeNode(Node):
         self._robot_key = self.robot.to_dict()
         sens = self.robot.table("sensors")
         self._imu_cov = cv.imu_orientation_covariance(
-            math.radians(math.hypot(sens["imu_sigma_deg"], sens["imu_bias_deg"])))
+            math.radians(math.hypot(sens["imu_sigma_deg"], sens["imu_bias_deg"]))
+        )
         self._tof_sigma_rel = float(sens["tof_sigma_rel"])
         self.published = 0
         t = self.names.topic
@@ -138,7 +153,8 @@ class BridgeNode(Node):
         self.timer = self.create_timer(1.0 / self.rate_hz, self._tick)
         self.get_logger().info(
             f"robot {self.robot.name!r} ({self.robot.n_modules} modules) on /{ns}: "
-            f"state at {self.rate_hz:g} Hz, frames under {self.names.world}")
+            f"state at {self.rate_hz:g} Hz, frames under {self.names.world}"
+        )
 
     def _make_sensor_publishers(self) -> None:
         t = self.names.topic
@@ -209,12 +225,17 @@ class BridgeNode(Node):
             the messages' header stamp.
         """
         pose = snap.pose
-        status = {"mode": snap.mode, "link": snap.link, "valid": snap.valid,
-                  "error_m": None if not math.isfinite(snap.error_m) else round(snap.error_m, 6),
-                  "reason": snap.reason, "valves": snap.valves, "faults": snap.faults}
+        status = {
+            "mode": snap.mode,
+            "link": snap.link,
+            "valid": snap.valid,
+            "error_m": None if not math.isfinite(snap.error_m) else round(snap.error_m, 6),
+            "reason": snap.reason,
+            "valves": snap.valves,
+            "faults": snap.faults,
+        }
         if snap.target is not None:
-            status["target"] = {"platform": snap.target[0],
-                                "position_m": [round(float(v), 6) for v in snap.target[1]]}
+            status["target"] = {"platform": snap.target[0], "position_m": [round(float(v), 6) for v in snap.target[1]]}
         self.pub_status.publish(String(data=json.dumps(status, separators=(",", ":"))))
         if pose is None:
             return
@@ -285,7 +306,8 @@ class BridgeNode(Node):
             m = marker(Marker.CYLINDER, k, "platforms")
             m.pose.position.x, m.pose.position.y, m.pose.position.z = (float(v) for v in g.positions_m[k])
             m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w = (
-                float(v) for v in g.quaternions[k])
+                float(v) for v in g.quaternions[k]
+            )
             m.scale.x = m.scale.y = float(g.diameters_m[k])
             m.scale.z = scene.DISC_THICKNESS_M
             m.color = _color(*scene.disc_color(k))

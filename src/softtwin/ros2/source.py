@@ -126,7 +126,7 @@ class Source:
 
     robot: Robot
 
-    def start(self, timeout_s: float = 10.0) -> "Source":
+    def start(self, timeout_s: float = 10.0) -> Source:
         """Connect to the robot; return self.
 
         Parameters
@@ -199,9 +199,19 @@ class LocalSource(Source):
         Period of the observe/control loop thread.
     """
 
-    def __init__(self, robot: Robot, port: str | None = None, *, baud: int = 115200,
-                 observer: str | None = None, tare_s: float = 0.0, tolerance_m: float = 3e-3,
-                 move_timeout_s: float = 30.0, sim_seed: int = 0, period_s: float = 0.01) -> None:
+    def __init__(
+        self,
+        robot: Robot,
+        port: str | None = None,
+        *,
+        baud: int = 115200,
+        observer: str | None = None,
+        tare_s: float = 0.0,
+        tolerance_m: float = 3e-3,
+        move_timeout_s: float = 30.0,
+        sim_seed: int = 0,
+        period_s: float = 0.01,
+    ) -> None:
         from ..observers import DEFAULT_OBSERVER, make_observer
 
         self.robot = robot
@@ -242,7 +252,7 @@ class LocalSource(Source):
         self._thread = threading.Thread(target=self._run, name="ros2-bridge-loop", daemon=True)
 
     # --- life cycle ----------------------------------------------------------------------------
-    def start(self, timeout_s: float = 10.0) -> "LocalSource":
+    def start(self, timeout_s: float = 10.0) -> LocalSource:
         """Start the twin (``--sim``), the link and the loop; wait for ready.
 
         Parameters
@@ -269,8 +279,7 @@ class LocalSource(Source):
                 port = self.twin.port
             kw = {"boot_timeout_s": 0.3}
             log.info("digital twin of %s behind %s", self.robot.name, port)
-        self.link = SerialLink(port, self.baud, on_telemetry=self._inbox.append,
-                               on_state=self._on_link_state, **kw)
+        self.link = SerialLink(port, self.baud, on_telemetry=self._inbox.append, on_state=self._on_link_state, **kw)
         self.guard = GuardedDevice(self.link)
         self.watchdog.start()
         self._thread.start()
@@ -384,9 +393,14 @@ class LocalSource(Source):
             kw = {}
             if info is not None and getattr(info, "pulse_max_s", 0):
                 kw = {"pulse_max_s": info.pulse_max_s, "fill_max_s": info.fill_max_s}
-            self.controller = ClosedLoop(self.robot, self._guarded(), tolerance_m=self.tolerance_m,
-                                         margin_m=min(1e-3, self.tolerance_m / 3),
-                                         timeout_s=self.move_timeout_s, **kw)
+            self.controller = ClosedLoop(
+                self.robot,
+                self._guarded(),
+                tolerance_m=self.tolerance_m,
+                margin_m=min(1e-3, self.tolerance_m / 3),
+                timeout_s=self.move_timeout_s,
+                **kw,
+            )
         return self.controller
 
     def _run(self) -> None:
@@ -434,8 +448,9 @@ class LocalSource(Source):
                     self._guarded().disarm()
                     self._mode, self._reason = status.mode, status.reason
                     if self.health.mark_frozen(status.suspect):
-                        log.warning("sensors marked frozen: IMU %s, TOF %s", self.health.imu_frozen,
-                                    self.health.tof_frozen)
+                        log.warning(
+                            "sensors marked frozen: IMU %s, TOF %s", self.health.imu_frozen, self.health.tof_frozen
+                        )
                     log.info("move %s%s", status.mode, f": {status.reason}" if status.reason else "")
             elif not self._estopped:
                 ctl.update(now, est)  # keeps observing at rest: the next move plans at once
@@ -446,9 +461,18 @@ class LocalSource(Source):
         mode = "estop" if self._estopped else self._mode
         if self._link_state not in ("ready",) and self._link_state != "connecting":
             mode = "unknown"
-        snap = Snapshot(now, est.pose if est is not None and est.valid else None, valid,
-                        self._link_state, mode, error, self._reason, self._target, self._valves,
-                        list(self._faults))
+        snap = Snapshot(
+            now,
+            est.pose if est is not None and est.valid else None,
+            valid,
+            self._link_state,
+            mode,
+            error,
+            self._reason,
+            self._target,
+            self._valves,
+            list(self._faults),
+        )
         with self._lock:
             self._snap = snap
 
@@ -494,8 +518,13 @@ class LocalSource(Source):
 
     def _valid(self, now: float) -> bool:
         est = self._estimate
-        return bool(self._link_state == "ready" and est is not None and est.valid
-                    and self.health.all_ok(now) and np.all(np.isfinite(est.pose.p_tip)))
+        return bool(
+            self._link_state == "ready"
+            and est is not None
+            and est.valid
+            and self.health.all_ok(now)
+            and np.all(np.isfinite(est.pose.p_tip))
+        )
 
     def _drain(self, now: float) -> None:
         from ..link import ImuSample, StatusSample, TofSample
@@ -523,8 +552,9 @@ class LocalSource(Source):
             if not 0 <= i < M:
                 continue
             if isinstance(s, ImuSample):
-                self._events.append(SensorEvent("imu", s.module, s.ok, s.host_t_s,
-                                                roll_rad=s.roll_rad, pitch_rad=s.pitch_rad))
+                self._events.append(
+                    SensorEvent("imu", s.module, s.ok, s.host_t_s, roll_rad=s.roll_rad, pitch_rad=s.pitch_rad)
+                )
                 if self.health.on_imu(i, s.ok, s.roll_rad, s.pitch_rad, s.host_t_s):
                     if roll is None or pitch is None:
                         roll, pitch = np.full(M, np.nan), np.full(M, np.nan)
@@ -598,7 +628,7 @@ class _Connection:
         from websockets.sync.client import connect
 
         # entered like a context manager (websockets >= 15 warns about bare connections)
-        self.ws = connect(url, open_timeout=10, close_timeout=1, max_size=2 ** 22).__enter__()
+        self.ws = connect(url, open_timeout=10, close_timeout=1, max_size=2**22).__enter__()
         self.lock = threading.Lock()
         self.closed = threading.Event()
         self.send({"type": "hello", "token": token, "role": role, "client": name, "protocol": 1})
@@ -663,8 +693,15 @@ class ServerSource(Source):
         The server's robot description: set when it comes (:meth:`start` waits for it).
     """
 
-    def __init__(self, url: str, token: str | None = None, *, tolerance_m: float = 3e-3,
-                 name: str = "softtwin-ros2", heartbeat_s: float = 0.15) -> None:
+    def __init__(
+        self,
+        url: str,
+        token: str | None = None,
+        *,
+        tolerance_m: float = 3e-3,
+        name: str = "softtwin-ros2",
+        heartbeat_s: float = 0.15,
+    ) -> None:
         self.url, self.token = parse_server_url(url, token)
         self.tolerance_m = float(tolerance_m)
         self.name = name
@@ -682,7 +719,7 @@ class ServerSource(Source):
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
 
-    def start(self, timeout_s: float = 10.0) -> "ServerSource":
+    def start(self, timeout_s: float = 10.0) -> ServerSource:
         """Connect as a viewer and wait for the robot description (raises if none comes).
 
         Parameters
@@ -740,8 +777,11 @@ class ServerSource(Source):
         target = np.asarray(target_m, float).reshape(-1)
         if target.size != 3 or not np.all(np.isfinite(target)):
             return False, f"target must be 3 finite coordinates [m], got {target.tolist()}"
-        msg = {"type": "move", "position_mm": [round(float(v) * 1e3, 3) for v in target],
-               "tolerance_mm": round(self.tolerance_m * 1e3, 3)}
+        msg = {
+            "type": "move",
+            "position_mm": [round(float(v) * 1e3, 3) for v in target],
+            "tolerance_mm": round(self.tolerance_m * 1e3, 3),
+        }
         if platform is not None:
             msg["platform"] = int(platform)
         ok, why = self._operator_send(msg)
@@ -831,23 +871,44 @@ class ServerSource(Source):
             prev = last[i] if i < len(last) else {}
             if s.get("tof_mm") != prev.get("tof_mm") or s.get("tof_ok") != prev.get("tof_ok"):
                 d = s.get("tof_mm")
-                self._events.append(SensorEvent("tof", i + 1, bool(s.get("tof_ok")), now,
-                                                distance_m=math.nan if d is None else d * 1e-3))
+                self._events.append(
+                    SensorEvent(
+                        "tof", i + 1, bool(s.get("tof_ok")), now, distance_m=math.nan if d is None else d * 1e-3
+                    )
+                )
             if (s.get("roll_deg"), s.get("pitch_deg"), s.get("imu_ok")) != (
-                    prev.get("roll_deg"), prev.get("pitch_deg"), prev.get("imu_ok")):
+                prev.get("roll_deg"),
+                prev.get("pitch_deg"),
+                prev.get("imu_ok"),
+            ):
                 r, p = s.get("roll_deg"), s.get("pitch_deg")
-                self._events.append(SensorEvent(
-                    "imu", i + 1, bool(s.get("imu_ok")) and r is not None and p is not None, now,
-                    roll_rad=math.nan if r is None else math.radians(r),
-                    pitch_rad=math.nan if p is None else math.radians(p)))
+                self._events.append(
+                    SensorEvent(
+                        "imu",
+                        i + 1,
+                        bool(s.get("imu_ok")) and r is not None and p is not None,
+                        now,
+                        roll_rad=math.nan if r is None else math.radians(r),
+                        pitch_rad=math.nan if p is None else math.radians(p),
+                    )
+                )
         self._last_sensors = sensors
         tgt = msg.get("target")
         target = self._target
         if isinstance(tgt, dict) and tgt.get("position_mm") is not None:
             target = (tgt.get("platform"), np.asarray(tgt["position_mm"], float) * 1e-3)
         err = msg.get("error_mm")
-        snap = Snapshot(now, pose, bool(msg.get("valid")), str(msg.get("link", "unknown")),
-                        str(msg.get("mode", "unknown")), math.nan if err is None else err * 1e-3,
-                        self._reason, target, str(msg.get("valves", "")), list(msg.get("faults") or []))
+        snap = Snapshot(
+            now,
+            pose,
+            bool(msg.get("valid")),
+            str(msg.get("link", "unknown")),
+            str(msg.get("mode", "unknown")),
+            math.nan if err is None else err * 1e-3,
+            self._reason,
+            target,
+            str(msg.get("valves", "")),
+            list(msg.get("faults") or []),
+        )
         with self._lock:
             self._snap = snap

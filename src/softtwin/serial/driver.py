@@ -96,8 +96,7 @@ class DeviceCommands:
     """The commands of a robot device, in SI. A subclass provides
     ``_command(verb, args, timeout_s) -> CommandResult`` (over its ``HostSession``)."""
 
-    def inflate(self, module: int, actuator: int, duration_s: float,
-                timeout_s: float | None = None) -> CommandResult:
+    def inflate(self, module: int, actuator: int, duration_s: float, timeout_s: float | None = None) -> CommandResult:
         """Open the inflate valve of one actuator for ``duration_s``.
 
         Parameters
@@ -118,8 +117,7 @@ class DeviceCommands:
         """
         return self._command("INF", (module, actuator, duration_s), timeout_s)
 
-    def vent(self, module: int, actuator: int, duration_s: float,
-             timeout_s: float | None = None) -> CommandResult:
+    def vent(self, module: int, actuator: int, duration_s: float, timeout_s: float | None = None) -> CommandResult:
         """Open the vent valve of one actuator for ``duration_s`` (see :meth:`inflate`).
 
         Parameters

@@ -16,8 +16,9 @@ Events returned by the session (``receive_bytes``, ``tick``, ``connect``, ``lose
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields as dc_fields, replace
-from typing import TYPE_CHECKING, ClassVar, Union
+from dataclasses import dataclass, replace
+from dataclasses import fields as dc_fields
+from typing import TYPE_CHECKING, ClassVar
 
 from .. import protocol as p
 
@@ -25,12 +26,33 @@ if TYPE_CHECKING:
     from .host import PendingCommand
 
 __all__ = [
-    "CONNECTING", "READY", "LOST", "CLOSED", "LINK_STATES",
-    "REASON_TIMEOUT", "REASON_LINK_LOST", "REASON_NOT_READY", "REASON_CLOSED",
-    "REASON_UNCONFIRMED", "REASON_UNSUPPORTED",
-    "CommandResult", "LinkInfo", "LinkCounters", "TofSample", "ImuSample", "StatusSample",
-    "Sample", "BootSeen", "Connecting", "Ready", "Lost", "Closed", "CommandDone", "Event",
-    "StateChange", "STATE_CHANGES",
+    "CONNECTING",
+    "READY",
+    "LOST",
+    "CLOSED",
+    "LINK_STATES",
+    "REASON_TIMEOUT",
+    "REASON_LINK_LOST",
+    "REASON_NOT_READY",
+    "REASON_CLOSED",
+    "REASON_UNCONFIRMED",
+    "REASON_UNSUPPORTED",
+    "CommandResult",
+    "LinkInfo",
+    "LinkCounters",
+    "TofSample",
+    "ImuSample",
+    "StatusSample",
+    "Sample",
+    "BootSeen",
+    "Connecting",
+    "Ready",
+    "Lost",
+    "Closed",
+    "CommandDone",
+    "Event",
+    "StateChange",
+    "STATE_CHANGES",
 ]
 
 CONNECTING = "connecting"
@@ -156,7 +178,7 @@ class LinkCounters:
     telemetry_dropped: int = 0
     callback_errors: int = 0
 
-    def copy(self) -> "LinkCounters":
+    def copy(self) -> LinkCounters:
         return replace(self)
 
     def as_dict(self) -> dict[str, int]:
@@ -253,7 +275,7 @@ class StatusSample:
     seq: int | None = None
 
 
-Sample = Union[TofSample, ImuSample, StatusSample]
+Sample = TofSample | ImuSample | StatusSample
 
 
 @dataclass(frozen=True, slots=True)
@@ -344,12 +366,11 @@ class CommandDone:
     result : CommandResult
     """
 
-    command: "PendingCommand"
+    command: PendingCommand
     result: CommandResult
 
 
-StateChange = Union[Connecting, Ready, Lost, Closed]
+StateChange = Connecting | Ready | Lost | Closed
 #: The event classes that change ``state`` (for ``isinstance``).
 STATE_CHANGES = (Connecting, Ready, Lost, Closed)
-Event = Union[TofSample, ImuSample, StatusSample, BootSeen, Connecting, Ready, Lost, Closed,
-              CommandDone]
+Event = TofSample | ImuSample | StatusSample | BootSeen | Connecting | Ready | Lost | Closed | CommandDone

@@ -47,10 +47,29 @@ from __future__ import annotations
 import math
 
 from .. import protocol as p
-from .events import (CLOSED, CONNECTING, LOST, READY, REASON_CLOSED, REASON_LINK_LOST,
-                     REASON_NOT_READY, REASON_TIMEOUT, BootSeen, Closed, CommandDone,
-                     CommandResult, Connecting, Event, ImuSample, LinkCounters, LinkInfo, Lost,
-                     Ready, StatusSample, TofSample)
+from .events import (
+    CLOSED,
+    CONNECTING,
+    LOST,
+    READY,
+    REASON_CLOSED,
+    REASON_LINK_LOST,
+    REASON_NOT_READY,
+    REASON_TIMEOUT,
+    BootSeen,
+    Closed,
+    CommandDone,
+    CommandResult,
+    Connecting,
+    Event,
+    ImuSample,
+    LinkCounters,
+    LinkInfo,
+    Lost,
+    Ready,
+    StatusSample,
+    TofSample,
+)
 
 __all__ = ["HostSession", "PendingCommand", "TimeUnwrapper", "COMMAND_VERBS"]
 
@@ -60,9 +79,9 @@ _NO_ARGS = {"CLOSE": p.CloseFrame, "ESTOP": p.EstopFrame, "RESET": p.ResetFrame}
 _PULSES = {"INF": p.InfFrame, "VNT": p.VntFrame}
 
 # phases of CONNECTING
-_IDLE = "idle"        # not connecting (before connect(), or ready / lost / closed)
-_BOOT_WAIT = "boot"   # listening, sending nothing, until BOOT or the boot time-out
-_HELLO = "hello"      # HELLO sent, waiting for its VER
+_IDLE = "idle"  # not connecting (before connect(), or ready / lost / closed)
+_BOOT_WAIT = "boot"  # listening, sending nothing, until BOOT or the boot time-out
+_HELLO = "hello"  # HELLO sent, waiting for its VER
 #: Times closer than this are the same instant [s] (sums of float periods: 0.1 + 0.1 + 0.1).
 _EPS_S = 1e-9
 
@@ -188,19 +207,24 @@ class HostSession:
         Cuts the received bytes into lines (at most ``MAX_LINE`` bytes are buffered).
     """
 
-    def __init__(self, port: str = "", *, boot_timeout_s: float = 2.0,
-                 handshake_timeout_s: float = 0.5, handshake_attempts: int = 3,
-                 command_timeout_s: float = 0.5, heartbeat_period_s: float = 0.1,
-                 silence_timeout_s: float = 1.0) -> None:
+    def __init__(
+        self,
+        port: str = "",
+        *,
+        boot_timeout_s: float = 2.0,
+        handshake_timeout_s: float = 0.5,
+        handshake_attempts: int = 3,
+        command_timeout_s: float = 0.5,
+        heartbeat_period_s: float = 0.1,
+        silence_timeout_s: float = 1.0,
+    ) -> None:
         self.boot_timeout_s = _positive("boot_timeout_s", boot_timeout_s)
         self.handshake_timeout_s = _positive("handshake_timeout_s", handshake_timeout_s)
         self.command_timeout_s = _positive("command_timeout_s", command_timeout_s)
         self.heartbeat_period_s = _positive("heartbeat_period_s", heartbeat_period_s)
         self.silence_timeout_s = _positive("silence_timeout_s", silence_timeout_s)
-        if isinstance(handshake_attempts, bool) or not isinstance(handshake_attempts, int) \
-                or handshake_attempts < 1:
-            raise ValueError(f"HostSession: handshake_attempts {handshake_attempts!r} must be "
-                             f"an int >= 1")
+        if isinstance(handshake_attempts, bool) or not isinstance(handshake_attempts, int) or handshake_attempts < 1:
+            raise ValueError(f"HostSession: handshake_attempts {handshake_attempts!r} must be an int >= 1")
         self.handshake_attempts = handshake_attempts
         self.port = port
         self.state = CONNECTING
@@ -220,7 +244,7 @@ class HostSession:
         self._deadline = math.inf  # of the phase: end of the BOOT wait, or of the VER wait
         self._attempts = 0
         self._hello_ref: int | None = None
-        self._boot_seen = False    # a BOOT arrived since the last HELLO
+        self._boot_seen = False  # a BOOT arrived since the last HELLO
         self._reset_cause: str | None = None
         self._ever_ready = False
         self._next_hb = math.inf
@@ -319,9 +343,17 @@ class HostSession:
         for seq in [s for s, c in self._pending.items() if due >= c.deadline_s]:
             cmd = self._pending.pop(seq)
             self.counters.timeouts += 1
-            self._finish(cmd, CommandResult(
-                False, REASON_TIMEOUT, now_s - cmd.sent_s, seq,
-                f"no answer to {cmd.verb} {seq} in {cmd.deadline_s - cmd.sent_s:g} s"), events)
+            self._finish(
+                cmd,
+                CommandResult(
+                    False,
+                    REASON_TIMEOUT,
+                    now_s - cmd.sent_s,
+                    seq,
+                    f"no answer to {cmd.verb} {seq} in {cmd.deadline_s - cmd.sent_s:g} s",
+                ),
+                events,
+            )
         if self._phase == _BOOT_WAIT and due >= self._deadline:
             self._hello(now_s)  # no BOOT: the board was up already
         elif self._phase == _HELLO and due >= self._deadline:
@@ -341,8 +373,9 @@ class HostSession:
                     self._next_hb = now_s + self.heartbeat_period_s
         return events
 
-    def command(self, verb: str, args: tuple = (), now_s: float = 0.0,
-                timeout_s: float | None = None) -> tuple[bytes, PendingCommand]:
+    def command(
+        self, verb: str, args: tuple = (), now_s: float = 0.0, timeout_s: float | None = None
+    ) -> tuple[bytes, PendingCommand]:
         """Send one command, or refuse it locally.
 
         Parameters
@@ -455,10 +488,10 @@ class HostSession:
         if isinstance(typed, p.TofFrame):
             return TofSample(typed.module, typed.distance_m, typed.status, t_s, now_s, typed.seq)
         if isinstance(typed, p.ImuFrame):
-            return ImuSample(typed.module, typed.roll_rad, typed.pitch_rad, typed.calib,
-                             typed.status, t_s, now_s, typed.seq)
-        s = StatusSample(typed.fault_flags, typed.valves, typed.fills_s, typed.rx_bad, t_s,
-                         now_s, typed.seq)
+            return ImuSample(
+                typed.module, typed.roll_rad, typed.pitch_rad, typed.calib, typed.status, t_s, now_s, typed.seq
+            )
+        s = StatusSample(typed.fault_flags, typed.valves, typed.fills_s, typed.rx_bad, t_s, now_s, typed.seq)
         self.last_status = s
         return s
 
@@ -475,9 +508,18 @@ class HostSession:
         else:
             self.counters.naks += 1
         reason = "" if ok else typed.reason
-        self._finish(cmd, CommandResult(
-            ok, reason, now_s - cmd.sent_s, typed.ref,
-            "" if ok else f"{cmd.verb} {typed.ref} refused: {reason}", confirmed=True), events)
+        self._finish(
+            cmd,
+            CommandResult(
+                ok,
+                reason,
+                now_s - cmd.sent_s,
+                typed.ref,
+                "" if ok else f"{cmd.verb} {typed.ref} refused: {reason}",
+                confirmed=True,
+            ),
+            events,
+        )
 
     def _boot(self, boot: p.BootFrame, now_s: float, events: list[Event]) -> None:
         self._boot_seen = True
@@ -493,16 +535,29 @@ class HostSession:
 
     def _accept_ver(self, ver: p.VerFrame, now_s: float, events: list[Event]) -> None:
         if ver.proto != p.PROTOCOL_VERSION:
-            why = (f"{self.port}: firmware {ver.fw_version} speaks protocol {ver.proto}, "
-                   f"this host speaks {p.PROTOCOL_VERSION}")
+            why = (
+                f"{self.port}: firmware {ver.fw_version} speaks protocol {ver.proto}, "
+                f"this host speaks {p.PROTOCOL_VERSION}"
+            )
             return self._lose(why, now_s, events, fatal=True)
         if ver.watchdog_ms / 1000.0 < 2 * self.heartbeat_period_s:
-            why = (f"{self.port}: firmware watchdog {ver.watchdog_ms} ms is shorter than two "
-                   f"heartbeat periods ({self.heartbeat_period_s:g} s)")
+            why = (
+                f"{self.port}: firmware watchdog {ver.watchdog_ms} ms is shorter than two "
+                f"heartbeat periods ({self.heartbeat_period_s:g} s)"
+            )
             return self._lose(why, now_s, events, fatal=True)
-        self.info = LinkInfo(self.port, ver.proto, ver.fw_version, ver.modules, ver.actuators,
-                             ver.pulse_max_s, ver.fill_max_s, ver.watchdog_s, self._reset_cause,
-                             ver.limits)
+        self.info = LinkInfo(
+            self.port,
+            ver.proto,
+            ver.fw_version,
+            ver.modules,
+            ver.actuators,
+            ver.pulse_max_s,
+            ver.fill_max_s,
+            ver.watchdog_s,
+            self._reset_cause,
+            ver.limits,
+        )
         reconnected = self._ever_ready
         if reconnected:
             self.counters.reconnects += 1
@@ -522,8 +577,9 @@ class HostSession:
             if why:
                 return CommandResult(False, p.RANGE, detail=f"not sent: {why}")
         elif cmd.verb == "RATE" and not p.RATE_MIN_HZ <= cmd.args[0] <= p.RATE_MAX_HZ:
-            return CommandResult(False, p.RANGE, detail=f"rate {cmd.args[0]} Hz outside "
-                                 f"{p.RATE_MIN_HZ}..{p.RATE_MAX_HZ}")
+            return CommandResult(
+                False, p.RANGE, detail=f"rate {cmd.args[0]} Hz outside {p.RATE_MIN_HZ}..{p.RATE_MAX_HZ}"
+            )
         if self.state != READY:
             return CommandResult(False, REASON_NOT_READY, detail=f"link is {self.state}")
         return None
@@ -538,8 +594,11 @@ class HostSession:
             for name, v in (("module", module), ("actuator", actuator)):
                 if isinstance(v, bool) or not isinstance(v, int):
                     raise TypeError(f"{verb}: {name} {v!r} must be an int")
-            if isinstance(duration_s, bool) or not isinstance(duration_s, (int, float)) \
-                    or not math.isfinite(duration_s):
+            if (
+                isinstance(duration_s, bool)
+                or not isinstance(duration_s, (int, float))
+                or not math.isfinite(duration_s)
+            ):
                 raise ValueError(f"{verb}: duration_s {duration_s!r} is not a finite number [s]")
             return module, actuator, int(round(duration_s * 1000.0))
         if verb == "RATE":
@@ -587,11 +646,11 @@ class HostSession:
         if reason == REASON_LINK_LOST:
             self.counters.lost_commands += len(pending)
         for seq, cmd in pending.items():
-            self._finish(cmd, CommandResult(False, reason, now_s - cmd.sent_s, seq, detail),
-                         events)
+            self._finish(cmd, CommandResult(False, reason, now_s - cmd.sent_s, seq, detail), events)
 
-    def _lose(self, reason: str, now_s: float, events: list[Event], fatal: bool = False,
-              board_reset: bool = False) -> None:
+    def _lose(
+        self, reason: str, now_s: float, events: list[Event], fatal: bool = False, board_reset: bool = False
+    ) -> None:
         self.last_error = reason
         self.fatal = self.fatal or fatal
         self._fail_pending(REASON_LINK_LOST, reason, now_s, events)

@@ -70,14 +70,17 @@ def web_root() -> Path:
 
 def _response(status: int, body: bytes, content_type: str, extra: list | None = None) -> Response:
     st = http.HTTPStatus(status)
-    headers = Headers([
-        ("Date", email.utils.formatdate(usegmt=True)),
-        ("Connection", "close"),
-        ("Content-Length", str(len(body))),
-        ("Content-Type", content_type),
-        ("X-Content-Type-Options", "nosniff"),
-        ("Referrer-Policy", "no-referrer"),
-    ] + (extra or []))
+    headers = Headers(
+        [
+            ("Date", email.utils.formatdate(usegmt=True)),
+            ("Connection", "close"),
+            ("Content-Length", str(len(body))),
+            ("Content-Type", content_type),
+            ("X-Content-Type-Options", "nosniff"),
+            ("Referrer-Policy", "no-referrer"),
+        ]
+        + (extra or [])
+    )
     return Response(st.value, st.phrase, headers, body)
 
 
@@ -111,8 +114,7 @@ class AuthThrottle:
         first delay, longest delay, decay time constant of the score.
     """
 
-    def __init__(self, free: float = 5.0, base_s: float = 0.05, max_s: float = 2.0,
-                 tau_s: float = 60.0) -> None:
+    def __init__(self, free: float = 5.0, base_s: float = 0.05, max_s: float = 2.0, tau_s: float = 60.0) -> None:
         self.free, self.base_s, self.max_s, self.tau_s = free, base_s, max_s, tau_s
         self._score: dict[str, tuple[float, float]] = {}
         self._locks: dict[str, asyncio.Lock] = {}
@@ -220,8 +222,15 @@ class WebApp:
         Static files (default :func:`web_root`).
     """
 
-    def __init__(self, service: RobotService, host: str = "127.0.0.1", port: int = 8080, *,
-                 ssl_context=None, root: Path | None = None) -> None:
+    def __init__(
+        self,
+        service: RobotService,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        *,
+        ssl_context=None,
+        root: Path | None = None,
+    ) -> None:
         self.service = service
         self.host = host
         self.port = port
@@ -246,14 +255,17 @@ class WebApp:
         """Listen (returns once the socket is bound; :attr:`port` is the real port)."""
         cfg = self.service.config
         self.server = await serve(
-            self._handler, self.host, self.port,
+            self._handler,
+            self.host,
+            self.port,
             process_request=self._process_request,
             ssl=self.ssl_context,
             max_size=cfg.max_message_bytes,
             max_queue=32,
             write_limit=64 * 1024,
             compression=None,
-            ping_interval=20.0, ping_timeout=20.0,
+            ping_interval=20.0,
+            ping_timeout=20.0,
             close_timeout=2.0,
             server_header=None,
         )
@@ -271,7 +283,7 @@ class WebApp:
             self.server.close(close_connections=True)
             try:
                 await asyncio.wait_for(self.server.wait_closed(), 3.0)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 log.warning("some connections did not close in time")
 
     # --- HTTP ------------------------------------------------------------------------------
@@ -320,8 +332,11 @@ class WebApp:
             local_ip = connection.local_address[0]
         except Exception:
             local_ip = None
-        allowed_ports = {self.port} | {urlsplit(o).port or _default_port(urlsplit(o).scheme)
-                                       for o in self.service.config.allowed_origins if urlsplit(o).scheme}
+        allowed_ports = {self.port} | {
+            urlsplit(o).port or _default_port(urlsplit(o).scheme)
+            for o in self.service.config.allowed_origins
+            if urlsplit(o).scheme
+        }
         return port in allowed_ports and host in self.host_names(local_ip)
 
     def _process_request(self, connection: ServerConnection, request) -> Response | None:
@@ -338,8 +353,11 @@ class WebApp:
         host = _one_header(request.headers, "Host")
         if not self._host_ok(connection, host):
             self.refused_host += 1
-            log.warning("refused a request for host %r from %s (not a name of this server; "
-                        "--allow-host NAME adds one)", host, _peer(connection))
+            log.warning(
+                "refused a request for host %r from %s (not a name of this server; --allow-host NAME adds one)",
+                host,
+                _peer(connection),
+            )
             return _response(421, b"this server does not serve that host\n", "text/plain; charset=utf-8")
         path = request.path.split("?", 1)[0]
         if path == "/ws":
@@ -350,8 +368,7 @@ class WebApp:
                     _split_host(u.netloc, u.scheme or self.scheme)  # a malformed port: 400
             if origin is not None and not self._origin_ok(origin, host):
                 self.refused_origin += 1
-                log.warning("refused a WebSocket from origin %r (this server is %s://%r)",
-                            origin, self.scheme, host)
+                log.warning("refused a WebSocket from origin %r (this server is %s://%r)", origin, self.scheme, host)
                 return _response(403, b"foreign origin refused\n", "text/plain; charset=utf-8")
             return None
         return self._static(path)
@@ -367,8 +384,9 @@ class WebApp:
         if len(rel) > 4096 or any(len(part.encode("utf-8", "replace")) > 255 for part in rel.split("/")):
             raise BadRequest("path too long (a name over 255 bytes, or over 4096 in all)")
         if rel in ("", "index.html") and not (self.root / "index.html").is_file():
-            return _response(200, PLACEHOLDER_HTML.encode(), "text/html; charset=utf-8",
-                             [("Cache-Control", "no-cache")])
+            return _response(
+                200, PLACEHOLDER_HTML.encode(), "text/html; charset=utf-8", [("Cache-Control", "no-cache")]
+            )
         if "\x00" in rel:
             return _response(400, b"bad path\n", "text/plain; charset=utf-8")
         target = (self.root / (rel or "index.html")).resolve()
@@ -425,7 +443,7 @@ class WebApp:
                 pass
         try:
             first = await asyncio.wait_for(ws.recv(), svc.config.hello_timeout_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             await self._refuse(ws, f"no hello within {svc.config.hello_timeout_s:g} s")
             return
         except ConnectionClosed:
@@ -461,8 +479,11 @@ class WebApp:
                     break
         except ConnectionClosed as e:
             if e.rcvd is None and e.sent is not None and e.sent.code == 1009:
-                log.warning("client %s sent a message over %d bytes: closed (1009)",
-                            client.session, svc.config.max_message_bytes)
+                log.warning(
+                    "client %s sent a message over %d bytes: closed (1009)",
+                    client.session,
+                    svc.config.max_message_bytes,
+                )
         finally:
             svc.remove_client(client)
             if client.task is not None:

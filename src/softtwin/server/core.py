@@ -31,8 +31,9 @@ import hmac
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import orjson
@@ -104,9 +105,17 @@ class RobotService:
         ``length_max_mm`` (default: ``robot``, the description the server started with).
     """
 
-    def __init__(self, robot: Robot, link: Any = None, config: ServerConfig | None = None, *,
-                 recorder: Any = None, truth: Callable[[], Any] | None = None,
-                 controller_factory: Callable | None = None, envelope: Robot | None = None) -> None:
+    def __init__(
+        self,
+        robot: Robot,
+        link: Any = None,
+        config: ServerConfig | None = None,
+        *,
+        recorder: Any = None,
+        truth: Callable[[], Any] | None = None,
+        controller_factory: Callable | None = None,
+        envelope: Robot | None = None,
+    ) -> None:
         if config is None:
             import secrets
 
@@ -129,8 +138,10 @@ class RobotService:
         self.observer = make_observer(self.observer_name, robot, self.config.tare_s)
         self._taring = self.observer.taring
         if self._taring:
-            log.info("IMU calibration: keep the robot vented and straight for the first %.1f s of telemetry",
-                     self.config.tare_s)
+            log.info(
+                "IMU calibration: keep the robot vented and straight for the first %.1f s of telemetry",
+                self.config.tare_s,
+            )
         self._workspace = self._compute_workspace()
         # link
         self.link: Any = None  # SerialLink, VirtualDevice, LegacyLink: duck-typed
@@ -248,10 +259,20 @@ class RobotService:
         self.watchdog.start()
         self._tasks.append(asyncio.create_task(self._ticker(), name="ticker"))
         self._tasks.append(asyncio.create_task(self._state_timer(), name="state-timer"))
-        self._record("/robot", {"revision": self.revision, "robot": self.robot.to_dict(),
-                                "source": self.robot.source, "tare_s": self.config.tare_s})
-        self._record_event("server", f"softtwin {__version__} started: {self.robot.name}, "
-                           f"{self.robot.n_modules} modules, observer {self.observer_name}")
+        self._record(
+            "/robot",
+            {
+                "revision": self.revision,
+                "robot": self.robot.to_dict(),
+                "source": self.robot.source,
+                "tare_s": self.config.tare_s,
+            },
+        )
+        self._record_event(
+            "server",
+            f"softtwin {__version__} started: {self.robot.name}, "
+            f"{self.robot.n_modules} modules, observer {self.observer_name}",
+        )
         if self.inbox_pending():
             self.loop.call_soon(self._drain)
         if self.link is not None:
@@ -287,7 +308,7 @@ class RobotService:
         elif self.guard is not None and self.link_state == READY:
             try:
                 await asyncio.wait_for(loop.run_in_executor(self._safety_pool, self.guard.halt, "shutdown"), 2.0)
-            except (asyncio.TimeoutError, Exception):
+            except (TimeoutError, Exception):
                 log.error("shutdown: CLOSE not confirmed")
         for c in list(self.clients.values()):
             c.close_sender()
@@ -385,12 +406,21 @@ class RobotService:
             self.valid = self._was_valid = False
             if self.move is not None:
                 self._aborted_by_link = True
-                self._end_move(Mode.STOPPED, EventKind.LINK_LOST, "serial link lost: move aborted", close=False,
-                               event=False, halt=False)
+                self._end_move(
+                    Mode.STOPPED,
+                    EventKind.LINK_LOST,
+                    "serial link lost: move aborted",
+                    close=False,
+                    event=False,
+                    halt=False,
+                )
             self.mode = Mode.UNKNOWN
             self.valid = self._was_valid = False
-            self._event(EventKind.LINK_LOST, f"serial link lost ({getattr(self.link, 'last_error', '') or state}); "
-                        "the firmware watchdog closes the valves")
+            self._event(
+                EventKind.LINK_LOST,
+                f"serial link lost ({getattr(self.link, 'last_error', '') or state}); "
+                "the firmware watchdog closes the valves",
+            )
         self._push_state()
 
     def _check_robot_matches(self) -> None:
@@ -519,8 +549,17 @@ class RobotService:
         est = self.observer.update(t, tof, roll, pitch, estimate=estimate)
         if self.recorder is not None:  # the row is built after the state went out (these
             # arrays are never changed once fed)
-            self._record_later(self._record_input, t, self._epoch, estimate, self.robot.n_modules,
-                               tof, roll, pitch, self.recorder.now_ns())
+            self._record_later(
+                self._record_input,
+                t,
+                self._epoch,
+                estimate,
+                self.robot.n_modules,
+                tof,
+                roll,
+                pitch,
+                self.recorder.now_ns(),
+            )
         if not estimate:
             return
         self._fed = False
@@ -545,13 +584,24 @@ class RobotService:
             self._taring = taring
             if not taring:
                 log.info("IMU calibration pose taken (the first %.1f s of telemetry at rest)", self.config.tare_s)
-        ok = (self.link_state == READY and est is not None and est.valid and not taring
-              and s.all_ok(now) and bool(np.all(np.isfinite(est.pose.p_tip))))
+        ok = (
+            self.link_state == READY
+            and est is not None
+            and est.valid
+            and not taring
+            and s.all_ok(now)
+            and bool(np.all(np.isfinite(est.pose.p_tip)))
+        )
         self.valid = ok
         if self._was_valid and not ok and self.link_state == READY:
             bad = s.bad_modules(now)
-            log.warning("sensors invalid: %s", [(i + 1, s.tof_ok[i], s.imu_ok[i], round(now - s.tof_t[i], 3),
-                                                 round(now - s.imu_t[i], 3)) for i in range(self.robot.n_modules)])
+            log.warning(
+                "sensors invalid: %s",
+                [
+                    (i + 1, s.tof_ok[i], s.imu_ok[i], round(now - s.tof_t[i], 3), round(now - s.imu_t[i], 3))
+                    for i in range(self.robot.n_modules)
+                ],
+            )
             msg = s.describe(now) or "the estimate is not valid"
             if self.move is not None:
                 self._end_move(Mode.STOPPED, EventKind.SENSOR_INVALID, msg + ": move stopped, valves closed")
@@ -571,14 +621,18 @@ class RobotService:
         if flags & Fault.ESTOP and not self.estop_latched and s.host_t_s > self._reset_ack_t:
             self.estop_latched = True
             if self.move is not None:
-                self._end_move(Mode.ESTOP, EventKind.ESTOP, "emergency stop (robot): move aborted", close=False,
-                               event=False)
+                self._end_move(
+                    Mode.ESTOP, EventKind.ESTOP, "emergency stop (robot): move aborted", close=False, event=False
+                )
             guard = self._guarded()
             guard.disarm()
             guard.mark_estopped()
             self.mode = Mode.ESTOP
-            self._event(EventKind.ESTOP, "emergency stop latched by the robot (e-stop input or firmware)",
-                        {"source": "firmware"})
+            self._event(
+                EventKind.ESTOP,
+                "emergency stop latched by the robot (e-stop input or firmware)",
+                {"source": "firmware"},
+            )
 
     def _after_estimate(self, probe_t: float | None, cycle_end: bool) -> None:
         """After new telemetry: drive the closed loop; push a state at the end of a telemetry
@@ -652,13 +706,17 @@ class RobotService:
         bad = getattr(est, "tof_implausible", None)
         if bad is not None and bad.any():  # a reading no module can give: not OK either
             tof_ok = [ok and not b for ok, b in zip(tof_ok, bad.tolist())]
-        sensors = [{
-            "tof_mm": None if tof is None else round(tof * 1e3, 1),
-            "tof_filtered_mm": h,
-            "roll_deg": None if r is None else round(math.degrees(r), 2),
-            "pitch_deg": None if p is None else round(math.degrees(p), 2),
-            "tof_ok": tok, "imu_ok": iok,
-        } for tof, h, r, p, tok, iok in zip(s.tof_m, heights, s.roll, s.pitch, tof_ok, imu_ok)]
+        sensors = [
+            {
+                "tof_mm": None if tof is None else round(tof * 1e3, 1),
+                "tof_filtered_mm": h,
+                "roll_deg": None if r is None else round(math.degrees(r), 2),
+                "pitch_deg": None if p is None else round(math.degrees(p), 2),
+                "tof_ok": tok,
+                "imu_ok": iok,
+            }
+            for tof, h, r, p, tok, iok in zip(s.tof_m, heights, s.roll, s.pitch, tof_ok, imu_ok)
+        ]
         faults = fault_names(self.fw_faults) if self.link_state == READY else []
         if self.estop_latched and "ESTOP" not in faults:
             faults.append("ESTOP")
@@ -672,11 +730,21 @@ class RobotService:
             error = round(float(np.linalg.norm(est.pose.platform(k) - tgt.position)) * 1e3, 2)
         self.seq += 1
         return {
-            "type": "state", "seq": self.seq, "t_s": round(self.now_s(), 4),
-            "link": self.link_api_state, "mode": self.mode_api, "valid": valid,
-            "tip_mm": tip, "platforms": platforms, "lengths_mm": lengths, "sensors": sensors,
+            "type": "state",
+            "seq": self.seq,
+            "t_s": round(self.now_s(), 4),
+            "link": self.link_api_state,
+            "mode": self.mode_api,
+            "valid": valid,
+            "tip_mm": tip,
+            "platforms": platforms,
+            "lengths_mm": lengths,
+            "sensors": sensors,
             "valves": self.valves if self.link_state == READY else "-" * self.robot.n_actuators,
-            "faults": faults, "target": target, "error_mm": error, "observer": self.observer_name,
+            "faults": faults,
+            "target": target,
+            "error_mm": error,
+            "observer": self.observer_name,
             "recording": self.recording_api,
         }
 
@@ -755,8 +823,12 @@ class RobotService:
             if self._stall_flag is not None:
                 gap, self._stall_flag = self._stall_flag, None
                 if self.move is not None:
-                    self._end_move(Mode.STOPPED, EventKind.STOPPED,
-                                   f"event loop stalled for {gap * 1e3:.0f} ms: valves closed", close=False)
+                    self._end_move(
+                        Mode.STOPPED,
+                        EventKind.STOPPED,
+                        f"event loop stalled for {gap * 1e3:.0f} ms: valves closed",
+                        close=False,
+                    )
             for c in list(self.clients.values()):
                 if not c.closed and c.stalled(now):
                     c.drop(f"its socket took nothing for {c.send_timeout_s:g} s")
@@ -827,27 +899,58 @@ class RobotService:
         while session in self.clients:
             session = new_session_id()
         name = printable(hello.get("client") or f"client-{session}")
-        c = Client(ws, session, name, rate_per_s=self.config.max_messages_per_s,
-                   send_queue_max=self.config.send_queue_max, send_timeout_s=self.config.send_timeout_s,
-                   on_sent=self.latency.sent)
+        c = Client(
+            ws,
+            session,
+            name,
+            rate_per_s=self.config.max_messages_per_s,
+            send_queue_max=self.config.send_queue_max,
+            send_timeout_s=self.config.send_timeout_s,
+            on_sent=self.latency.sent,
+        )
         self.clients[session] = c
         c.task = asyncio.create_task(c.run_sender(), name=f"send-{session}")
         role = "viewer"
         if hello["role"] == "operator" and self.lease.holder is None:
             self._set_holder(session, announce=False)
             role = "operator"
-        log.info("client %s (%s) connected as %s%s", session, name, role,
-                 "" if role == hello["role"] else " (the lease is held)")
-        self._record("/commands", {"source": "client", "session": session, "type": "hello",
-                                   "message": {"role": hello["role"], "client": name}, "t_s": self.now_s()})
+        log.info(
+            "client %s (%s) connected as %s%s",
+            session,
+            name,
+            role,
+            "" if role == hello["role"] else " (the lease is held)",
+        )
+        self._record(
+            "/commands",
+            {
+                "source": "client",
+                "session": session,
+                "type": "hello",
+                "message": {"role": hello["role"], "client": name},
+                "t_s": self.now_s(),
+            },
+        )
         cfg = self.config
-        c.enqueue(dumps({
-            "type": "welcome", "protocol": PROTOCOL, "server": f"softtwin {__version__}",
-            "session": session, "role": role, "observers": list(OBSERVERS),
-            "observer": self.observer_name, "heartbeat_timeout_ms": cfg.heartbeat_timeout_s * 1e3,
-            "state_rate_hz": cfg.state_rate_hz,
-            "limits": {"max_message_bytes": cfg.max_message_bytes,
-                       "max_messages_per_s": cfg.max_messages_per_s}}))
+        c.enqueue(
+            dumps(
+                {
+                    "type": "welcome",
+                    "protocol": PROTOCOL,
+                    "server": f"softtwin {__version__}",
+                    "session": session,
+                    "role": role,
+                    "observers": list(OBSERVERS),
+                    "observer": self.observer_name,
+                    "heartbeat_timeout_ms": cfg.heartbeat_timeout_s * 1e3,
+                    "state_rate_hz": cfg.state_rate_hz,
+                    "limits": {
+                        "max_message_bytes": cfg.max_message_bytes,
+                        "max_messages_per_s": cfg.max_messages_per_s,
+                    },
+                }
+            )
+        )
         c.enqueue(self._robot_message())
         if role == "operator":
             self._broadcast_lease()
@@ -866,8 +969,9 @@ class RobotService:
         c.close_sender()
         if self.clients.pop(c.session, None) is None:
             return
-        log.info("client %s (%s) disconnected%s", c.session, c.name,
-                 f" ({c.dropped_reason})" if c.dropped_reason else "")
+        log.info(
+            "client %s (%s) disconnected%s", c.session, c.name, f" ({c.dropped_reason})" if c.dropped_reason else ""
+        )
         if self.lease.holder == c.session:
             self._abandon_moves("the operator disconnected: move stopped, valves closed")
             self._set_holder(None)
@@ -891,8 +995,7 @@ class RobotService:
         return np.ascontiguousarray(np.round(pose.p_upper * 1e3, 1).transpose(1, 0, 2))  # (M, n, 3)
 
     def _lease_message(self, session: str) -> str:
-        return dumps({"type": "lease_state", "holder": self.lease.holder,
-                           "you": self.lease.holder == session})
+        return dumps({"type": "lease_state", "holder": self.lease.holder, "you": self.lease.holder == session})
 
     def _broadcast_lease(self) -> None:
         for s, c in self.clients.items():
@@ -989,10 +1092,19 @@ class RobotService:
         if not c.refusal_bucket.take(now):
             c.refusals_unrecorded += 1
             return
-        self._record("/commands", {"source": "client", "session": c.session, "type": e.ref or "?",
-                                   "refused": e.code, "reason": e.message[:self.REFUSAL_TEXT_MAX],
-                                   "bytes": size, "unrecorded_before": c.refusals_unrecorded,
-                                   "t_s": self.now_s()})
+        self._record(
+            "/commands",
+            {
+                "source": "client",
+                "session": c.session,
+                "type": e.ref or "?",
+                "refused": e.code,
+                "reason": e.message[: self.REFUSAL_TEXT_MAX],
+                "bytes": size,
+                "unrecorded_before": c.refusals_unrecorded,
+                "t_s": self.now_s(),
+            },
+        )
         c.refusals_unrecorded = 0
 
     def _rate_ok(self, c: Client, now: float, mtype: str | None) -> bool:
@@ -1001,9 +1113,9 @@ class RobotService:
         c.flood.add(now)
         if now - c.last_rate_error >= 0.1:  # at most 10 refusals a second are answered
             c.last_rate_error = now
-            self._error(c, "rate_limited",
-                        f"more than {self.config.max_messages_per_s:g} messages per second: refused",
-                        mtype)
+            self._error(
+                c, "rate_limited", f"more than {self.config.max_messages_per_s:g} messages per second: refused", mtype
+            )
         return False
 
     def _dispatch(self, c: Client, mtype: str, msg: dict) -> None:
@@ -1012,9 +1124,13 @@ class RobotService:
             if "move" in msg and mv is not None and c.session == mv.session and msg["move"] != mv.client_id:
                 # the operator's client says which move it believes runs: not this one (its
                 # stop, or the end of this move, was lost on the way): stop now
-                self._end_move(Mode.STOPPED, EventKind.STOPPED, "stopped: the operator's client is not running "
-                               f"this move (its heartbeat names move {msg['move']!r}): valves closed",
-                               data={"heartbeat_move": msg["move"]})
+                self._end_move(
+                    Mode.STOPPED,
+                    EventKind.STOPPED,
+                    "stopped: the operator's client is not running "
+                    f"this move (its heartbeat names move {msg['move']!r}): valves closed",
+                    data={"heartbeat_move": msg["move"]},
+                )
             return
         if mtype == "ping":
             out = {"type": "pong", "t_s": round(self.now_s(), 4)}
@@ -1029,11 +1145,15 @@ class RobotService:
             return
         if mtype in OPERATOR_TYPES and self.lease.holder != c.session:
             if self.lease.holder is None:
-                raise MessageError("forbidden", f"{mtype}: only the operator may do this; "
-                                   "take the lease first (lease acquire)", mtype)
+                raise MessageError(
+                    "forbidden", f"{mtype}: only the operator may do this; take the lease first (lease acquire)", mtype
+                )
             holder = self.clients.get(self.lease.holder)
-            raise MessageError("lease_held", f"{mtype}: the lease is held by {self.lease.holder}"
-                               f"{f' ({holder.name})' if holder else ''}", mtype)
+            raise MessageError(
+                "lease_held",
+                f"{mtype}: the lease is held by {self.lease.holder}{f' ({holder.name})' if holder else ''}",
+                mtype,
+            )
         if mtype == "set_target":
             self._set_target(msg.get("platform"), msg["position_mm"], mtype)
         elif mtype == "move":
@@ -1050,8 +1170,9 @@ class RobotService:
         # recorded once acted on (a refusal is recorded, bounded, by handle_text); a geometry
         # edit's description is recorded under /robot with its revision
         rec = {"revision": self.revision} if mtype == "set_geometry" else msg
-        self._record("/commands", {"source": "client", "session": c.session, "type": mtype,
-                                   "message": rec, "t_s": self.now_s()})
+        self._record(
+            "/commands", {"source": "client", "session": c.session, "type": mtype, "message": rec, "t_s": self.now_s()}
+        )
 
     # --- lease ------------------------------------------------------------------------------
     def _lease_request(self, c: Client, action: str) -> None:
@@ -1069,9 +1190,13 @@ class RobotService:
             h = self.clients.get(holder)
             silent = time.monotonic() - (h.last_rx if h else -math.inf)
             if h is not None and silent < self.lease.timeout_s:
-                raise MessageError("lease_held", f"lease acquire: held by {holder} ({h.name}), "
-                                   f"active {silent:.1f} s ago (take-over after "
-                                   f"{self.lease.timeout_s:g} s of silence)", "lease")
+                raise MessageError(
+                    "lease_held",
+                    f"lease acquire: held by {holder} ({h.name}), "
+                    f"active {silent:.1f} s ago (take-over after "
+                    f"{self.lease.timeout_s:g} s of silence)",
+                    "lease",
+                )
             self._abandon_moves("the operator was silent: lease taken over")
             log.info("lease taken over from %s (silent %.1f s) by %s", holder, silent, c.session)
         self._set_holder(c.session)
@@ -1082,16 +1207,22 @@ class RobotService:
         if platform is not None:
             platform = int(platform)
             if not 1 <= platform <= M:
-                raise MessageError("invalid_target", f"platform: this robot has {M} platforms "
-                                   f"(1..{M}; null = the tip), got {platform}", ref)
+                raise MessageError(
+                    "invalid_target",
+                    f"platform: this robot has {M} platforms (1..{M}; null = the tip), got {platform}",
+                    ref,
+                )
         pos = np.asarray(position_mm, float) * MM
         limit = max(1.0, 5.0 * self.robot.rest_height())
         for i, v in enumerate(pos):
             if not math.isfinite(v):
                 raise MessageError("invalid_target", f"position_mm[{i}]: must be a finite number", ref)
             if abs(v) > limit:
-                raise MessageError("invalid_target", f"position_mm[{i}]: {v / MM:g} mm is outside the "
-                                   f"sane range (+-{limit / MM:g} mm)", ref)
+                raise MessageError(
+                    "invalid_target",
+                    f"position_mm[{i}]: {v / MM:g} mm is outside the sane range (+-{limit / MM:g} mm)",
+                    ref,
+                )
         return platform, pos
 
     def _set_target(self, platform, position_mm, ref: str) -> _Target:
@@ -1136,8 +1267,7 @@ class RobotService:
             if wait > 0 and mine == self._move_req:
                 await asyncio.sleep(wait)
             if mine != self._move_req:  # a newer move, or a stop, came while this one waited
-                self._error(c, "busy", "move: superseded before it started (the latest move, "
-                            "or a stop, wins)", "move")
+                self._error(c, "busy", "move: superseded before it started (the latest move, or a stop, wins)", "move")
                 return
             try:
                 await self._start_move(c, msg)
@@ -1155,8 +1285,12 @@ class RobotService:
         if "position_mm" in msg:
             self._set_target(msg.get("platform"), msg["position_mm"], "move")
         elif "platform" in msg and (self.target is None or msg["platform"] != self.target.platform):
-            raise MessageError("invalid_target", "platform: not the platform of the current target; "
-                               "give position_mm with it (or set the target with set_target)", "move")
+            raise MessageError(
+                "invalid_target",
+                "platform: not the platform of the current target; "
+                "give position_mm with it (or set the target with set_target)",
+                "move",
+            )
         if self.estop_latched or self.mode == Mode.ESTOP:
             raise MessageError("fault", "move: the emergency stop is latched; send reset first", "move")
         if self.link_state != READY:
@@ -1180,7 +1314,8 @@ class RobotService:
         self._starting = gen
         try:
             res = await self._running_loop().run_in_executor(
-                self._control_pool, self._start_job, gen, tgt.position.copy(), tgt.platform, tol_m, est)
+                self._control_pool, self._start_job, gen, tgt.position.copy(), tgt.platform, tol_m, est
+            )
         except Exception as exc:
             log.exception("move start failed")
             guard.disarm()
@@ -1208,15 +1343,22 @@ class RobotService:
             if reason.startswith("sensor"):
                 raise MessageError("not_ready", f"move: {reason}", "move")
             raise MessageError("invalid_target", f"move: {reason}", "move")
-        self.move = _Move(gen, tgt.position.copy(), tgt.platform, tol_m, time.monotonic(), c.session,
-                          client_id=msg.get("id"))
+        self.move = _Move(
+            gen, tgt.position.copy(), tgt.platform, tol_m, time.monotonic(), c.session, client_id=msg.get("id")
+        )
         self.mode = Mode.MOVING
         p = (tgt.position * 1e3).round(2).tolist()
         where = "the tip" if tgt.platform is None else f"platform {tgt.platform}"
-        self._event(EventKind.MOVE_STARTED, f"moving {where} to ({p[0]:g}, {p[1]:g}, {p[2]:g}) mm "
-                    f"within {tol_m * 1e3:g} mm",
-                    {"target_mm": p, "platform": tgt.platform, "tolerance_mm": tol_m * 1e3,
-                     **({"move_id": msg["id"]} if "id" in msg else {})})
+        self._event(
+            EventKind.MOVE_STARTED,
+            f"moving {where} to ({p[0]:g}, {p[1]:g}, {p[2]:g}) mm within {tol_m * 1e3:g} mm",
+            {
+                "target_mm": p,
+                "platform": tgt.platform,
+                "tolerance_mm": tol_m * 1e3,
+                **({"move_id": msg["id"]} if "id" in msg else {}),
+            },
+        )
         self._arm_heartbeat()
         self._push_state()
 
@@ -1283,13 +1425,22 @@ class RobotService:
     def _handle_status(self, st) -> None:
         if st.mode == "moving":
             return
-        data = {"error_mm": round(st.error_m * 1e3, 2) if math.isfinite(st.error_m) else None,
-                "time_s": round(st.elapsed_s, 2), "pulses": st.pulses}
+        data = {
+            "error_mm": round(st.error_m * 1e3, 2) if math.isfinite(st.error_m) else None,
+            "time_s": round(st.elapsed_s, 2),
+            "pulses": st.pulses,
+        }
         if st.mode == "reached":
             assert self.move is not None  # statuses are handled only while their move runs
             tol = self.move.tolerance_m * 1e3
-            self._end_move(Mode.IDLE, EventKind.REACHED, f"reached within {tol:g} mm in {st.elapsed_s:.1f} s",
-                           close=False, data=data, halt=False)
+            self._end_move(
+                Mode.IDLE,
+                EventKind.REACHED,
+                f"reached within {tol:g} mm in {st.elapsed_s:.1f} s",
+                close=False,
+                data=data,
+                halt=False,
+            )
         elif st.mode == "timeout":
             self._end_move(Mode.STOPPED, EventKind.TIMEOUT, st.reason or "time-out", data=data)
         elif st.reason.startswith("sensor"):
@@ -1306,8 +1457,17 @@ class RobotService:
             log.warning("sensors marked frozen: IMU %s, TOF %s", s.imu_frozen, s.tof_frozen)
             self._update_validity()
 
-    def _end_move(self, mode: Mode, kind: EventKind | None, message: str, *, close: bool = True,
-                  event: bool = True, data: dict | None = None, halt: bool = True) -> None:
+    def _end_move(
+        self,
+        mode: Mode,
+        kind: EventKind | None,
+        message: str,
+        *,
+        close: bool = True,
+        event: bool = True,
+        data: dict | None = None,
+        halt: bool = True,
+    ) -> None:
         """End the running move: disarm, close the valves (safety thread), set the mode."""
         if self.move is not None and self.move.client_id is not None:
             data = {**(data or {}), "move_id": self.move.client_id}
@@ -1339,8 +1499,11 @@ class RobotService:
             return
         owner = self.clients.get(self.move.session)
         if owner is None or self.lease.holder != self.move.session:
-            self._end_move(Mode.STOPPED, EventKind.OPERATOR_LOST, "the operator who started this move is gone: "
-                           "move stopped, valves closed")
+            self._end_move(
+                Mode.STOPPED,
+                EventKind.OPERATOR_LOST,
+                "the operator who started this move is gone: move stopped, valves closed",
+            )
             return
         now = time.monotonic()
         last = owner.last_rx
@@ -1349,10 +1512,13 @@ class RobotService:
             self._hb_timer = self._running_loop().call_later(left, self._heartbeat_check)
             return
         silent_ms = (now - last) * 1e3 if math.isfinite(last) else None
-        self._end_move(Mode.STOPPED, EventKind.OPERATOR_LOST,
-                       f"no message from the operator for {self.config.heartbeat_timeout_s * 1e3:.0f} ms: "
-                       "move stopped, valves closed",
-                       data={"silent_ms": round(silent_ms, 1) if silent_ms else None})
+        self._end_move(
+            Mode.STOPPED,
+            EventKind.OPERATOR_LOST,
+            f"no message from the operator for {self.config.heartbeat_timeout_s * 1e3:.0f} ms: "
+            "move stopped, valves closed",
+            data={"silent_ms": round(silent_ms, 1) if silent_ms else None},
+        )
 
     # --- stop / estop / reset -----------------------------------------------------------
     def _cancel_pending_moves(self) -> None:
@@ -1414,8 +1580,16 @@ class RobotService:
         if self.estop_latched and self.move is None and self._starting is None:
             self._estop_again(who, t_rx)
             return
-        self._record("/commands", {"source": "client", "session": c.session if c else None,
-                                   "type": "estop", "message": {}, "t_s": self.now_s()})
+        self._record(
+            "/commands",
+            {
+                "source": "client",
+                "session": c.session if c else None,
+                "type": "estop",
+                "message": {},
+                "t_s": self.now_s(),
+            },
+        )
         if self.guard is not None:
             self.guard.mark_estopped()  # from now on no CLOSE cuts the venting
             self._send_estop(t_rx)
@@ -1444,10 +1618,15 @@ class RobotService:
         if t_rx - self._estop_echo_t >= self.ESTOP_ECHO_S:
             n, self._estop_repeats = self._estop_repeats, 0
             self._estop_echo_t = t_rx
-            self._record("/commands", {"source": "client", "session": None, "type": "estop",
-                                       "message": {"repeated": n}, "t_s": self.now_s()})
-            self._event(EventKind.ESTOP, f"emergency stop still latched ({n} more e-stop(s), the latest by {who}); "
-                        "send reset to release it", {"source": who, "repeated": n})
+            self._record(
+                "/commands",
+                {"source": "client", "session": None, "type": "estop", "message": {"repeated": n}, "t_s": self.now_s()},
+            )
+            self._event(
+                EventKind.ESTOP,
+                f"emergency stop still latched ({n} more e-stop(s), the latest by {who}); send reset to release it",
+                {"source": who, "repeated": n},
+            )
 
     def _estop_sent(self, fut, t_rx: float, repeat: bool = False) -> None:
         """Safety thread: log the ESTOP outcome."""
@@ -1461,8 +1640,7 @@ class RobotService:
         if r.ok:
             log.log(logging.DEBUG if repeat else logging.WARNING, "ESTOP acknowledged %.1f ms after the request", dt)
         else:
-            log.error("ESTOP not confirmed (%s %s): the firmware watchdog closes the valves",
-                      r.reason, r.detail)
+            log.error("ESTOP not confirmed (%s %s): the firmware watchdog closes the valves", r.reason, r.detail)
 
     async def _reset_request(self, c: Client) -> None:
         async with self._command_lock():
@@ -1489,8 +1667,11 @@ class RobotService:
                 self._settle_until = time.monotonic() + SETTLE_AFTER_VENT_S
             if self.mode in (Mode.ESTOP, Mode.STOPPED):
                 self.mode = Mode.IDLE
-            self._event(EventKind.RESET, "faults cleared" + (" (emergency stop released: valves closed, "
-                                                     "the loop starts again from the sensors)" if was else ""))
+            self._event(
+                EventKind.RESET,
+                "faults cleared"
+                + (" (emergency stop released: valves closed, the loop starts again from the sensors)" if was else ""),
+            )
             self._push_state()
 
     # --- geometry / observer ------------------------------------------------------------
@@ -1502,24 +1683,31 @@ class RobotService:
             check_within_envelope(robot, self.envelope, "set_geometry")
             for table in ("actuator", "sensors", "twin"):
                 if dict(robot.params.get(table, {})) != dict(self.robot.params.get(table, {})):
-                    raise RobotError(f"set_geometry: {table}: the model's parameters are the robot's "
-                                     f"(from {self.envelope.source}), not editable from a client: send them "
-                                     "unchanged")
+                    raise RobotError(
+                        f"set_geometry: {table}: the model's parameters are the robot's "
+                        f"(from {self.envelope.source}), not editable from a client: send them "
+                        "unchanged"
+                    )
             workspace = self._compute_workspace(kin.Geometry.of(robot))
             if workspace is not None and not np.isfinite(workspace).all():
-                raise RobotError("set_geometry: the description gives no finite pose (check radius_mm "
-                                 "and the lengths)")
+                raise RobotError("set_geometry: the description gives no finite pose (check radius_mm and the lengths)")
         except RobotError as e:
             raise MessageError("invalid_geometry", str(e), "set_geometry") from None
         info = getattr(self.link, "info", None) if self.link is not None else None
         if info is not None and tuple(info.actuators) != robot.actuator_counts:
-            raise MessageError("invalid_geometry", (
-                f"set_geometry: modules: the connected robot has {info.modules} modules with "
-                f"{','.join(map(str, info.actuators))} actuators; the description has "
-                f"{robot.n_modules} with {','.join(map(str, robot.actuator_counts))}"), "set_geometry")
+            raise MessageError(
+                "invalid_geometry",
+                (
+                    f"set_geometry: modules: the connected robot has {info.modules} modules with "
+                    f"{','.join(map(str, info.actuators))} actuators; the description has "
+                    f"{robot.n_modules} with {','.join(map(str, robot.actuator_counts))}"
+                ),
+                "set_geometry",
+            )
         self._apply_robot(robot, workspace)
-        self._event(EventKind.GEOMETRY, f"robot description replaced (revision {self.revision})",
-                    {"revision": self.revision})
+        self._event(
+            EventKind.GEOMETRY, f"robot description replaced (revision {self.revision})", {"revision": self.revision}
+        )
 
     def _apply_robot(self, robot: Robot, workspace: Any = None) -> None:
         self.robot = robot
@@ -1537,8 +1725,15 @@ class RobotService:
             else:
                 self.target.preview = None
                 self._schedule_ik()
-        self._record("/robot", {"revision": self.revision, "robot": robot.to_dict(), "source": "set_geometry",
-                                "tare_s": self.config.tare_s})
+        self._record(
+            "/robot",
+            {
+                "revision": self.revision,
+                "robot": robot.to_dict(),
+                "source": "set_geometry",
+                "tare_s": self.config.tare_s,
+            },
+        )
         text = self._robot_message()
         for c in list(self.clients.values()):
             c.enqueue(text)
@@ -1567,8 +1762,9 @@ class RobotService:
 
     def _set_observer(self, name: str) -> None:
         if name not in OBSERVERS:
-            raise MessageError("bad_message", f"name: unknown observer {name!r} "
-                               f"(known: {', '.join(OBSERVERS)})", "set_observer")
+            raise MessageError(
+                "bad_message", f"name: unknown observer {name!r} (known: {', '.join(OBSERVERS)})", "set_observer"
+            )
         if name == self.observer_name:
             return
         self.observer_name = name
@@ -1580,11 +1776,14 @@ def _ik_preview(geo, position_m, platform, initial) -> dict:
     """Compute thread: the state's target object (mm) with the IK preview."""
     from ..control import solve_target
 
-    ik = solve_target(geo, position_m, platform, initial if initial is not None else
-                      np.mean(geo.flat_limits(), axis=0))
-    out = {"platform": platform, "position_mm": rounded(position_m * 1e3),
-           "reachable": bool(ik.success), "lengths_mm": rounded(ik.lengths * 1e3),
-           "residual_mm": round(float(ik.residual) * 1e3, 3)}
+    ik = solve_target(geo, position_m, platform, initial if initial is not None else np.mean(geo.flat_limits(), axis=0))
+    out = {
+        "platform": platform,
+        "position_mm": rounded(position_m * 1e3),
+        "reachable": bool(ik.success),
+        "lengths_mm": rounded(ik.lengths * 1e3),
+        "residual_mm": round(float(ik.residual) * 1e3, 3),
+    }
     if not ik.success:
         out["closest_mm"] = rounded(ik.position * 1e3)
     return out

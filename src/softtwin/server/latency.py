@@ -104,5 +104,9 @@ class LatencyLog:
         qs : sequence of float
             percentiles, 0..100.
         """
-        return {"latency": self._pct(self.latency, qs), "age": self._pct(self.age, qs),
-                "cpu": self._pct(self.cpu, qs), "wake": self._pct(self.wake, qs)}
+        return {
+            "latency": self._pct(self.latency, qs),
+            "age": self._pct(self.age, qs),
+            "cpu": self._pct(self.cpu, qs),
+            "wake": self._pct(self.wake, qs),
+        }

@@ -11,7 +11,8 @@ started.
 from __future__ import annotations
 
 import logging
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -94,19 +95,48 @@ class SessionRecord:
             t_obs = s.t_s + offset
             host = s.host_t_s - t0
             if isinstance(s, ImuSample):
-                self.write("/sensors/imu", {"module": s.module, "roll_rad": s.roll_rad,
-                                            "pitch_rad": s.pitch_rad, "calib": s.calib,
-                                            "status": s.status, "fw_t_s": s.t_s, "t_s": t_obs,
-                                            "host_t_s": host, "seq": s.seq})
+                self.write(
+                    "/sensors/imu",
+                    {
+                        "module": s.module,
+                        "roll_rad": s.roll_rad,
+                        "pitch_rad": s.pitch_rad,
+                        "calib": s.calib,
+                        "status": s.status,
+                        "fw_t_s": s.t_s,
+                        "t_s": t_obs,
+                        "host_t_s": host,
+                        "seq": s.seq,
+                    },
+                )
             elif isinstance(s, TofSample):
-                self.write("/sensors/tof", {"module": s.module, "distance_m": s.distance_m,
-                                            "status": s.status, "fw_t_s": s.t_s, "t_s": t_obs,
-                                            "host_t_s": host, "seq": s.seq})
+                self.write(
+                    "/sensors/tof",
+                    {
+                        "module": s.module,
+                        "distance_m": s.distance_m,
+                        "status": s.status,
+                        "fw_t_s": s.t_s,
+                        "t_s": t_obs,
+                        "host_t_s": host,
+                        "seq": s.seq,
+                    },
+                )
             else:
-                self.write("/sensors/status", {
-                    "faults": int(s.faults), "fault_names": fault_names(int(s.faults)),
-                    "valves": s.valves, "fills_s": list(s.fills_s), "rx_bad": s.rx_bad,
-                    "fw_t_s": s.t_s, "t_s": t_obs, "host_t_s": host, "seq": s.seq})
+                self.write(
+                    "/sensors/status",
+                    {
+                        "faults": int(s.faults),
+                        "fault_names": fault_names(int(s.faults)),
+                        "valves": s.valves,
+                        "fills_s": list(s.fills_s),
+                        "rx_bad": s.rx_bad,
+                        "fw_t_s": s.t_s,
+                        "t_s": t_obs,
+                        "host_t_s": host,
+                        "seq": s.seq,
+                    },
+                )
 
     def observer_input(self, t: float, epoch: int, estimate: bool, M: int, tof, roll, pitch, t_ns: int) -> None:
         """One observer update's input row (``/observer/input``).
@@ -129,11 +159,18 @@ class SessionRecord:
             log time.
         """
         nan = [None] * M
-        self.write("/observer/input", {
-            "t_s": t, "epoch": epoch, "estimate": estimate,
-            "tof_m": nan if tof is None else tof.tolist(),
-            "roll_rad": nan if roll is None else roll.tolist(),
-            "pitch_rad": nan if pitch is None else pitch.tolist()}, t_ns)
+        self.write(
+            "/observer/input",
+            {
+                "t_s": t,
+                "epoch": epoch,
+                "estimate": estimate,
+                "tof_m": nan if tof is None else tof.tolist(),
+                "roll_rad": nan if roll is None else roll.tolist(),
+                "pitch_rad": nan if pitch is None else pitch.tolist(),
+            },
+            t_ns,
+        )
 
     def estimate(self, est, observer: str, epoch: int, geo, target_m, valves: str) -> None:
         """An estimate, the twin's truth beside it, and its Foxglove frames.
@@ -160,18 +197,34 @@ class SessionRecord:
         pose = est.pose
         finite = bool(np.all(np.isfinite(pose.p_upper)))
         t_ns = self.recorder.now_ns()
-        self.write("/estimate", {
-            "t_s": est.t, "observer": observer, "valid": bool(est.valid),
-            "tip_m": pose.p_tip.tolist() if finite else None,
-            "upper_m": pose.p_upper.tolist() if finite else [],
-            "normals": pose.normals.tolist() if finite else [],
-            "height_m": est.height.tolist(), "lengths_m": pose.lengths.tolist(),
-            "epoch": epoch}, t_ns)
+        self.write(
+            "/estimate",
+            {
+                "t_s": est.t,
+                "observer": observer,
+                "valid": bool(est.valid),
+                "tip_m": pose.p_tip.tolist() if finite else None,
+                "upper_m": pose.p_upper.tolist() if finite else [],
+                "normals": pose.normals.tolist() if finite else [],
+                "height_m": est.height.tolist(),
+                "lengths_m": pose.lengths.tolist(),
+                "epoch": epoch,
+            },
+            t_ns,
+        )
         if self.truth is not None:
             try:
                 tp = self.truth()
-                self.write("/truth", {"t_s": est.t, "tip_m": tp.p_tip.tolist(), "upper_m": tp.p_upper.tolist(),
-                                      "lengths_m": tp.lengths.tolist()}, t_ns)
+                self.write(
+                    "/truth",
+                    {
+                        "t_s": est.t,
+                        "tip_m": tp.p_tip.tolist(),
+                        "upper_m": tp.p_upper.tolist(),
+                        "lengths_m": tp.lengths.tolist(),
+                    },
+                    t_ns,
+                )
             except Exception:
                 log.debug("truth unavailable", exc_info=True)
         if not finite:
@@ -199,6 +252,15 @@ class SessionRecord:
         t : float [s]
             when, on ``time.monotonic``.
         """
-        self.write("/commands", {"source": "server", "session": None, "type": verb,
-                                 "message": {"args": list(args)}, "ok": bool(result.ok),
-                                 "reason": result.reason, "t_s": t - self.t0})
+        self.write(
+            "/commands",
+            {
+                "source": "server",
+                "session": None,
+                "type": verb,
+                "message": {"args": list(args)},
+                "ok": bool(result.ok),
+                "reason": result.reason,
+                "t_s": t - self.t0,
+            },
+        )

@@ -21,7 +21,8 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from ..link import CommandResult
 
@@ -101,13 +102,11 @@ class GuardedDevice:
         if in_flight:
             with self._pulse_lock:  # the pulse that passed the check before disarm() is out now
                 result = self.close_all()
-        log.info("valves closed (%s): %s", reason,
-                 result.detail or ("ok" if result.ok else result.reason or "failed"))
+        log.info("valves closed (%s): %s", reason, result.detail or ("ok" if result.ok else result.reason or "failed"))
         return result
 
     # --- device API (what the closed loop calls) --------------------------------------------
-    def inflate(self, module: int, actuator: int, duration_s: float,
-                timeout_s: float | None = None) -> CommandResult:
+    def inflate(self, module: int, actuator: int, duration_s: float, timeout_s: float | None = None) -> CommandResult:
         """The link's ``inflate`` while armed; else refused (reason ``disarmed``), nothing sent.
 
         Parameters
@@ -123,8 +122,7 @@ class GuardedDevice:
         """
         return self._pulse("INF", self.link.inflate, module, actuator, duration_s, timeout_s)
 
-    def vent(self, module: int, actuator: int, duration_s: float,
-             timeout_s: float | None = None) -> CommandResult:
+    def vent(self, module: int, actuator: int, duration_s: float, timeout_s: float | None = None) -> CommandResult:
         """The link's ``vent`` while armed; else refused (reason ``disarmed``), nothing sent.
 
         Parameters
@@ -211,8 +209,7 @@ class GuardedDevice:
                 if not self._armed.is_set():
                     self.refused_disarmed += 1
                     return CommandResult(False, REASON_DISARMED, detail="no move is running: not sent")
-                return self._call(verb, (module, actuator, duration_s), fn, timeout_s,
-                                  module, actuator, duration_s)
+                return self._call(verb, (module, actuator, duration_s), fn, timeout_s, module, actuator, duration_s)
             finally:
                 self._pulsing = False
 
@@ -244,8 +241,7 @@ class LoopWatchdog:
         How often the thread looks.
     """
 
-    def __init__(self, on_stall: Callable[[float], None], stall_s: float = 0.3,
-                 period_s: float = 0.02) -> None:
+    def __init__(self, on_stall: Callable[[float], None], stall_s: float = 0.3, period_s: float = 0.02) -> None:
         self.on_stall = on_stall
         self.stall_s = float(stall_s)
         self.period_s = float(period_s)
@@ -257,7 +253,7 @@ class LoopWatchdog:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="loop-watchdog", daemon=True)
 
-    def start(self) -> "LoopWatchdog":
+    def start(self) -> LoopWatchdog:
         self.last_beat = time.monotonic()
         self._thread.start()
         return self
@@ -282,8 +278,7 @@ class LoopWatchdog:
             if gap > self.stall_s and not self._tripped:
                 self._tripped = True
                 self.stalls += 1
-                log.error("event loop stalled for %.0f ms%s", gap * 1e3,
-                          ": closing the valves" if self.armed else "")
+                log.error("event loop stalled for %.0f ms%s", gap * 1e3, ": closing the valves" if self.armed else "")
                 if self.armed:
                     try:
                         self.on_stall(gap)

@@ -23,8 +23,9 @@ import collections
 import logging
 import secrets
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 try:
     from websockets.protocol import State as _State
@@ -52,6 +53,7 @@ def text_frame(payload: bytes) -> bytes:
     else:
         head = bytes((0x81, 127)) + n.to_bytes(8, "big")
     return head + payload
+
 
 log = logging.getLogger("softtwin.server")
 
@@ -148,9 +150,17 @@ class Client:
         Called after each state message with a probe time went out (latency measurement).
     """
 
-    def __init__(self, ws: Any, session: str, name: str, *, rate_per_s: float = 100.0,
-                 send_queue_max: int = 64, send_timeout_s: float = 2.0,
-                 on_sent: Callable[[float, float], None] | None = None) -> None:
+    def __init__(
+        self,
+        ws: Any,
+        session: str,
+        name: str,
+        *,
+        rate_per_s: float = 100.0,
+        send_queue_max: int = 64,
+        send_timeout_s: float = 2.0,
+        on_sent: Callable[[float, float], None] | None = None,
+    ) -> None:
         self.ws = ws
         self.session = session
         self.name = name
@@ -181,8 +191,9 @@ class Client:
         return self._closed
 
     # --- sending ---------------------------------------------------------------------------
-    def enqueue(self, text: str, *, is_state: bool = False, probe_t: float | None = None,
-                frame: bytes | None = None) -> bool:
+    def enqueue(
+        self, text: str, *, is_state: bool = False, probe_t: float | None = None, frame: bytes | None = None
+    ) -> bool:
         """Send one message now if the socket takes it, else queue it.
 
         A state replaces the newest queued item if that is a state too (latest wins).
@@ -235,8 +246,12 @@ class Client:
         """
         ws = self.ws
         proto = getattr(ws, "protocol", None)
-        if proto is None or getattr(ws, "paused", True) or \
-                getattr(ws, "send_in_progress", True) is not None or proto.state is not _OPEN:
+        if (
+            proto is None
+            or getattr(ws, "paused", True)
+            or getattr(ws, "send_in_progress", True) is not None
+            or proto.state is not _OPEN
+        ):
             return False
         try:
             if frame is not None and not proto.extensions:

@@ -70,8 +70,7 @@ class SimTwin:
         The emulated UART's transmit buffer (default :func:`default_sim_tx_buffer`).
     """
 
-    def __init__(self, robot: Robot, seed: int = 0, baud: int | None = -1,
-                 tx_buffer_bytes: int | None = None) -> None:
+    def __init__(self, robot: Robot, seed: int = 0, baud: int | None = -1, tx_buffer_bytes: int | None = None) -> None:
         from ..protocol import LineAssembler
         from ..twin.pty import PtyTwin
 
@@ -82,8 +81,9 @@ class SimTwin:
             tx_buffer_bytes = default_sim_tx_buffer(robot)
         self._dir = tempfile.mkdtemp(prefix="softtwin-sim-")
         self.port = str(Path(self._dir) / "ttySIM")
-        self.twin = PtyTwin(robot, seed, link_path=self.port,
-                            firmware_args={"baud": baud, "tx_buffer_bytes": tx_buffer_bytes})
+        self.twin = PtyTwin(
+            robot, seed, link_path=self.port, firmware_args={"baud": baud, "tx_buffer_bytes": tx_buffer_bytes}
+        )
         self.baud = baud
         self.lines_in: list[tuple[float, bytes]] = []  # host lines received (time, line), bounded
         self._asm = LineAssembler(max_line=4096)
@@ -109,7 +109,7 @@ class SimTwin:
         return self.twin.firmware
 
     # --- switches ----------------------------------------------------------------------------
-    def start(self) -> "SimTwin":
+    def start(self) -> SimTwin:
         self.twin.start()
         return self
 
@@ -227,8 +227,7 @@ def _event_reporter(twin: SimTwin, stop: threading.Event, period_s: float = 0.00
                 except queue.Empty:
                     break
                 out.append((t, 1, f"host {t:.6f} {line.decode('ascii', 'replace').rstrip()}"))
-            out.extend((e.t_s, 0, f"valve {e.t_s:.6f} {e.actuator} {chars.get(int(e.state), '?')}")
-                       for e in new_valves)
+            out.extend((e.t_s, 0, f"valve {e.t_s:.6f} {e.actuator} {chars.get(int(e.state), '?')}") for e in new_valves)
             if out:
                 out.sort(key=lambda x: (x[0], x[1]))
                 try:
@@ -265,9 +264,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robot", default=str(default_robot_path()))
     p.add_argument("--baud", type=int, default=-1, help="0: unlimited; default: enough for the robot")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--events", action="store_true",
-                   help="print the valve changes and the host lines received, with their "
-                   "time.monotonic() (lines 'valve T J S' and 'host T LINE')")
+    p.add_argument(
+        "--events",
+        action="store_true",
+        help="print the valve changes and the host lines received, with their "
+        "time.monotonic() (lines 'valve T J S' and 'host T LINE')",
+    )
     a = p.parse_args(argv)
     twin = SimTwin(load_robot(a.robot), seed=a.seed, baud=None if a.baud == 0 else a.baud).start()
     stop = threading.Event()

@@ -35,8 +35,17 @@ __all__ = [
 
 #: Client -> server message types.
 CLIENT_TYPES = (
-    "hello", "heartbeat", "lease", "set_geometry", "set_target", "move", "stop", "estop",
-    "reset", "set_observer", "ping",
+    "hello",
+    "heartbeat",
+    "lease",
+    "set_geometry",
+    "set_target",
+    "move",
+    "stop",
+    "estop",
+    "reset",
+    "set_observer",
+    "ping",
 )
 #: Server -> client message types (a client sending one gets ``unknown_type``).
 SERVER_TYPES = ("welcome", "robot", "state", "event", "lease_state", "error", "pong")
@@ -95,6 +104,7 @@ def parse_json(text: str | bytes) -> Any:
 
 
 # --- primitive checks (JSON Schema semantics: bool is neither a number nor an integer) ---------
+
 
 def _kind(v: Any) -> str:
     if v is None:
@@ -215,8 +225,7 @@ def _platform(c: _Checker) -> None:
     if v is None:
         return
     if not is_integer(v) or not 1 <= v <= 200:
-        c.fail("platform", f"must be a platform number 1..200 or null (the tip), got {v!r}",
-               "invalid_target")
+        c.fail("platform", f"must be a platform number 1..200 or null (the tip), got {v!r}", "invalid_target")
 
 
 def _vec3(c: _Checker, key: str, code: str) -> None:
@@ -295,7 +304,7 @@ def _robot(c: _Checker) -> None:
 def _move_id(c, key: str) -> None:
     """A client's move id: an integer or a string of at most 64 characters."""
     v = c.msg[key]
-    if is_integer(v) and not abs(v) <= 2 ** 53:
+    if is_integer(v) and not abs(v) <= 2**53:
         c.fail(key, "an integer move id must be within +-2^53 (what JavaScript's numbers hold exactly)")
     if not (is_integer(v) or (isinstance(v, str) and len(v) <= 64)):
         c.fail(key, f"a move id must be an integer or a string of at most 64 characters, got {_kind(v)}")
@@ -329,8 +338,9 @@ def validate_client_message(msg: Any) -> str:
     if mtype not in CLIENT_TYPES:
         known = ", ".join(CLIENT_TYPES)
         hint = " (a server message)" if mtype in SERVER_TYPES else ""
-        raise MessageError("unknown_type", f"type: unknown message type {mtype[:40]!r}{hint}; "
-                           f"client messages: {known}", mtype[:40])
+        raise MessageError(
+            "unknown_type", f"type: unknown message type {mtype[:40]!r}{hint}; client messages: {known}", mtype[:40]
+        )
     c = _Checker(msg, mtype)
     if mtype == "hello":
         c.fields(("type", "token", "role", "client", "protocol"), ("token", "role"))
@@ -370,6 +380,6 @@ def validate_client_message(msg: Any) -> str:
         c.fields(("type", "id"))
         if "id" in msg and not (is_integer(msg["id"]) or isinstance(msg["id"], str)):
             c.fail("id", f"must be an integer or a string, got {_kind(msg['id'])}")
-        if "id" in msg and is_integer(msg["id"]) and not abs(msg["id"]) <= 2 ** 53:
+        if "id" in msg and is_integer(msg["id"]) and not abs(msg["id"]) <= 2**53:
             c.fail("id", "an integer id must be within +-2^53")
     return mtype

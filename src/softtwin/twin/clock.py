@@ -25,7 +25,8 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Callable, Protocol, runtime_checkable
+from collections.abc import Callable
+from typing import Protocol, runtime_checkable
 
 __all__ = ["Clock", "RealClock", "VirtualClock", "NS_PER_S"]
 

@@ -34,15 +34,28 @@ from __future__ import annotations
 
 import heapq
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
-from ..serial import (READY, REASON_TIMEOUT, STATE_CHANGES, CommandResult, DeviceCommands,
-                      HostSession, ImuSample, LinkCounters, LinkError, Lost, Sample,
-                      StatusSample, TelemetryQueue, TofSample)
-from ..serial.driver import session_attribute
 from ..robot import Robot
+from ..serial import (
+    READY,
+    REASON_TIMEOUT,
+    STATE_CHANGES,
+    CommandResult,
+    DeviceCommands,
+    HostSession,
+    ImuSample,
+    LinkCounters,
+    LinkError,
+    Lost,
+    Sample,
+    StatusSample,
+    TelemetryQueue,
+    TofSample,
+)
+from ..serial.driver import session_attribute
 from .clock import VirtualClock
 from .firmware import FirmwareEmulator
 from .robot import SimulatedRobot
@@ -77,8 +90,7 @@ class LineFaults:
         self.delay_s = 0.0
         self.dropped = self.corrupted = self.delayed = 0
 
-    def configure(self, drop: float | None = None, corrupt: float | None = None,
-                  delay_s: float | None = None) -> None:
+    def configure(self, drop: float | None = None, corrupt: float | None = None, delay_s: float | None = None) -> None:
         """Change any of the faults; None keeps one as it is.
 
         Parameters
@@ -88,8 +100,7 @@ class LineFaults:
         delay_s : float or None [s]
             delay of every line, >= 0.
         """
-        for name, v, hi in (("drop", drop, 1.0), ("corrupt", corrupt, 1.0),
-                            ("delay_s", delay_s, math.inf)):
+        for name, v, hi in (("drop", drop, 1.0), ("corrupt", corrupt, 1.0), ("delay_s", delay_s, math.inf)):
             if v is None:
                 continue
             if not (isinstance(v, (int, float)) and math.isfinite(v) and 0.0 <= v <= hi):
@@ -181,20 +192,34 @@ class VirtualDevice(DeviceCommands):
 
     port_url = "virtual"
 
-    def __init__(self, robot: Robot, seed: int = 0, clock: VirtualClock | None = None, *,
-                 sim: SimulatedRobot | None = None, firmware_args: dict | None = None,
-                 command_timeout_s: float = 0.5, heartbeat_period_s: float = 0.1,
-                 handshake_timeout_s: float = 0.5, boot_timeout_s: float = 2.0,
-                 silence_timeout_s: float = 1.0, queue_size: int = 1024,
-                 on_telemetry: Callable[[Sample], None] | None = None,
-                 on_state: Callable[[str], None] | None = None) -> None:
+    def __init__(
+        self,
+        robot: Robot,
+        seed: int = 0,
+        clock: VirtualClock | None = None,
+        *,
+        sim: SimulatedRobot | None = None,
+        firmware_args: dict | None = None,
+        command_timeout_s: float = 0.5,
+        heartbeat_period_s: float = 0.1,
+        handshake_timeout_s: float = 0.5,
+        boot_timeout_s: float = 2.0,
+        silence_timeout_s: float = 1.0,
+        queue_size: int = 1024,
+        on_telemetry: Callable[[Sample], None] | None = None,
+        on_state: Callable[[str], None] | None = None,
+    ) -> None:
         self.clock = clock if clock is not None else VirtualClock()
         if not getattr(self.clock, "virtual", False):
             raise ValueError("VirtualDevice needs a VirtualClock (use SerialLink in real time)")
         self.session = HostSession(
-            self.port_url, boot_timeout_s=boot_timeout_s, handshake_timeout_s=handshake_timeout_s,
-            command_timeout_s=command_timeout_s, heartbeat_period_s=heartbeat_period_s,
-            silence_timeout_s=silence_timeout_s)
+            self.port_url,
+            boot_timeout_s=boot_timeout_s,
+            handshake_timeout_s=handshake_timeout_s,
+            command_timeout_s=command_timeout_s,
+            heartbeat_period_s=heartbeat_period_s,
+            silence_timeout_s=silence_timeout_s,
+        )
         self.robot = robot
         self.seed = int(seed)
         self.sim = sim if sim is not None else SimulatedRobot(robot, seed, t0_s=self.clock.now())
@@ -311,8 +336,7 @@ class VirtualDevice(DeviceCommands):
         self._send(data)
         if cmd.result is None:  # the session times it out at its deadline, at the latest
             self.advance_to(cmd.deadline_s + 1.0, until=lambda: cmd.result is not None)
-        return cmd.result or CommandResult(False, REASON_TIMEOUT, self.clock.now() - cmd.sent_s,
-                                           cmd.seq, "no result")
+        return cmd.result or CommandResult(False, REASON_TIMEOUT, self.clock.now() - cmd.sent_s, cmd.seq, "no result")
 
     def _handle(self, events: list) -> None:
         """Deliver the samples, report the state changes; connect again after a loss."""
@@ -330,8 +354,9 @@ class VirtualDevice(DeviceCommands):
                         self._on_state(ev.state)
                     except Exception:
                         self._callback_errors += 1
-                if isinstance(ev, Lost) and not ev.fatal and not ev.board_reset \
-                        and not self._closed:  # no port to reopen: listen for the board again
+                if (
+                    isinstance(ev, Lost) and not ev.fatal and not ev.board_reset and not self._closed
+                ):  # no port to reopen: listen for the board again
                     self._handle(self.session.connect(self.clock.now()))
 
     def _send(self, data: bytes) -> None:
@@ -409,8 +434,11 @@ class VirtualDevice(DeviceCommands):
         while True:
             now_ns = clock.now_ns()
             t_ns = min(fw.next_event_ns(), end_ns)
-            for t in (s.next_deadline_s(), self._tx_heap[0][0] if self._tx_heap else math.inf,
-                      self._rx_heap[0][0] if self._rx_heap else math.inf):
+            for t in (
+                s.next_deadline_s(),
+                self._tx_heap[0][0] if self._tx_heap else math.inf,
+                self._rx_heap[0][0] if self._rx_heap else math.inf,
+            ):
                 if t < math.inf:
                     t_ns = min(t_ns, int(math.ceil(t * 1e9)))
             if t_ns > now_ns:

@@ -236,24 +236,35 @@ class FirmwareEmulator:
     b'BOOT 0 1.0.0 POWER*A7E4\\nVER 1 0 1 1.0.0 2 3,3 2000 6000 300*....\\n'
     """
 
-    def __init__(self, robot: Robot, sim: Any = None, clock: Clock | None = None, *,
-                 fw_version: str = FW_VERSION, reset_cause: str = "POWER",
-                 pulse_max_ms: int = p.DEFAULT_PULSE_MAX_MS,
-                 fill_max_ms: int = p.DEFAULT_FILL_MAX_MS,
-                 watchdog_ms: int = p.DEFAULT_WATCHDOG_MS,
-                 baud: int | None = DEFAULT_BAUD, tx_buffer_bytes: int = TX_BUFFER_BYTES,
-                 rx_buffer_bytes: int = RX_BUFFER_BYTES, ms_offset: int = 0) -> None:
+    def __init__(
+        self,
+        robot: Robot,
+        sim: Any = None,
+        clock: Clock | None = None,
+        *,
+        fw_version: str = FW_VERSION,
+        reset_cause: str = "POWER",
+        pulse_max_ms: int = p.DEFAULT_PULSE_MAX_MS,
+        fill_max_ms: int = p.DEFAULT_FILL_MAX_MS,
+        watchdog_ms: int = p.DEFAULT_WATCHDOG_MS,
+        baud: int | None = DEFAULT_BAUD,
+        tx_buffer_bytes: int = TX_BUFFER_BYTES,
+        rx_buffer_bytes: int = RX_BUFFER_BYTES,
+        ms_offset: int = 0,
+    ) -> None:
         self.robot = robot
         self.sim = sim
         self.clock = clock if clock is not None else RealClock()
         self.fw_version = fw_version
-        self.limits = p.RobotLimits(robot.n_modules, robot.actuator_counts, int(pulse_max_ms),
-                                    int(fill_max_ms), int(watchdog_ms))
+        self.limits = p.RobotLimits(
+            robot.n_modules, robot.actuator_counts, int(pulse_max_ms), int(fill_max_ms), int(watchdog_ms)
+        )
         if baud is not None and baud <= 0:
             raise ValueError(f"FirmwareEmulator: baud {baud} must be > 0 (or None)")
         if tx_buffer_bytes < 2 * TX_ANSWER_RESERVE:
-            raise ValueError(f"FirmwareEmulator: tx_buffer_bytes {tx_buffer_bytes} must be at "
-                             f"least {2 * TX_ANSWER_RESERVE}")
+            raise ValueError(
+                f"FirmwareEmulator: tx_buffer_bytes {tx_buffer_bytes} must be at least {2 * TX_ANSWER_RESERVE}"
+            )
         self.baud = baud
         self.tx_buffer_bytes = int(tx_buffer_bytes)
         self.rx_buffer_bytes = int(rx_buffer_bytes)
@@ -284,8 +295,7 @@ class FirmwareEmulator:
             raise ValueError(f"reset_cause {reset_cause!r} not one of {', '.join(p.RESET_CAUSES)}")
         self._boot_ns = self.clock.now_ns()
         now = 0
-        self.gate = p.CommandGate(self.limits, fill_ms=self._gate_fill_ms,
-                                  estop_input=lambda: self._estop_pressed)
+        self.gate = p.CommandGate(self.limits, fill_ms=self._gate_fill_ms, estop_input=lambda: self._estop_pressed)
         self._asm = p.LineAssembler(max_line=p.MAX_LINE)
         self._rx = bytearray()
         # (done_ns, bytes, is_answer) of the frames not yet through the line
@@ -329,7 +339,7 @@ class FirmwareEmulator:
         room = self.rx_buffer_bytes - len(self._rx)
         if len(data) > room:
             self.rx_overflow += len(data) - max(room, 0)
-            data = data[:max(room, 0)]
+            data = data[: max(room, 0)]
         self._rx += data
 
     def take_output(self) -> bytes:
@@ -378,8 +388,7 @@ class FirmwareEmulator:
             f |= p.Fault.ESTOP_INPUT
         if self._watchdog:
             f |= p.Fault.WATCHDOG
-        if any(s != p.TofStatus.OK for s in self._tof_status) or \
-                any(s != p.ImuStatus.OK for s in self._imu_status):
+        if any(s != p.TofStatus.OK for s in self._tof_status) or any(s != p.ImuStatus.OK for s in self._imu_status):
             f |= p.Fault.SENSOR
         if any(self.valves.at_limit(i) for i in range(self.n_actuators)):
             f |= p.Fault.FILL_LIMIT
@@ -480,7 +489,7 @@ class FirmwareEmulator:
         if self.sim is not None and hasattr(self.sim, "next_sample_s"):
             t_ns = min(t_ns, int(np.ceil(self.sim.next_sample_s() * 1e9)))
         for done, _, answer in self._txq:  # answers are through at an exact instant; telemetry
-            if answer or all_tx:           # is picked up at the next tick after it is through
+            if answer or all_tx:  # is picked up at the next tick after it is through
                 t_ns = min(t_ns, int(done))
                 break
         return max(t_ns, now_ns)
@@ -510,8 +519,7 @@ class FirmwareEmulator:
         states = [c.state for c in self.valves.ch]
         t = self._now_s()
         self.sim.step(t)
-        self.sim.set_valves(np.array([s == INFLATE for s in states]),
-                            np.array([s == VENT for s in states]))
+        self.sim.set_valves(np.array([s == INFLATE for s in states]), np.array([s == VENT for s in states]))
 
     def _estop(self, now: int) -> None:
         self.valves.update(now)
@@ -536,9 +544,20 @@ class FirmwareEmulator:
                 continue
             if ans.kind == "VER":
                 L = self.limits
-                self._send(p.VerFrame(self._next_seq(), ans.ref, p.PROTOCOL_VERSION,
-                                      self.fw_version, L.modules, L.actuators, L.pulse_max_ms,
-                                      L.fill_max_ms, L.watchdog_ms), True)
+                self._send(
+                    p.VerFrame(
+                        self._next_seq(),
+                        ans.ref,
+                        p.PROTOCOL_VERSION,
+                        self.fw_version,
+                        L.modules,
+                        L.actuators,
+                        L.pulse_max_ms,
+                        L.fill_max_ms,
+                        L.watchdog_ms,
+                    ),
+                    True,
+                )
             elif ans.kind == "ACK":
                 self._send(p.AckFrame(self._next_seq(), ans.ref), True)
             elif ans.kind == "NAK":
@@ -589,13 +608,13 @@ class FirmwareEmulator:
                         mm = max(mm, 0)
                     self._tof_last_ms[m] = now
                     self._tof_status[m] = status
-                    self._send(p.TofFrame(self._next_seq(), self._wire_ms(self._sample_ms(r.t_s)),
-                                          m + 1, mm, status), False)
+                    self._send(
+                        p.TofFrame(self._next_seq(), self._wire_ms(self._sample_ms(r.t_s)), m + 1, mm, status), False
+                    )
             elif now - self._tof_last_ms[m] >= TOF_STALE_MS:
                 self._tof_last_ms[m] = now
                 self._tof_status[m] = int(p.TofStatus.TIMEOUT)
-                self._send(p.TofFrame(self._next_seq(), self._wire_ms(now), m + 1, 0,
-                                      int(p.TofStatus.TIMEOUT)), False)
+                self._send(p.TofFrame(self._next_seq(), self._wire_ms(now), m + 1, 0, int(p.TofStatus.TIMEOUT)), False)
 
     def _telemetry(self, now: int) -> None:
         if now < self._next_tel_ms:
@@ -604,8 +623,12 @@ class FirmwareEmulator:
         self._next_tel_ms += period
         if now >= self._next_tel_ms:  # after a stall: skip the missed ticks, do not burst
             self._next_tel_ms = now + period
-        self._send(p.StaFrame(self._next_seq(), self._wire_ms(now), self.faults,
-                              self.valve_states(), self.fills_ms(), self.rx_bad), False)
+        self._send(
+            p.StaFrame(
+                self._next_seq(), self._wire_ms(now), self.faults, self.valve_states(), self.fills_ms(), self.rx_bad
+            ),
+            False,
+        )
         for m, r in enumerate(self._imu_latest):
             # the board reads every IMU at every telemetry tick (AvrHal::read_imu is always
             # true): one that never answered is NO_SENSOR, one gone quiet TIMEOUT
@@ -621,8 +644,7 @@ class FirmwareEmulator:
                 pitch = int(np.clip(round(np.degrees(r.pitch_rad) * 100.0), -18000, 18000))
             self._imu_status[m] = status
             # stamped when read, as the board does (its BNO055 output is at most 10 ms old)
-            self._send(p.ImuFrame(self._next_seq(), self._wire_ms(now), m + 1, roll, pitch,
-                                  calib, status), False)
+            self._send(p.ImuFrame(self._next_seq(), self._wire_ms(now), m + 1, roll, pitch, calib, status), False)
 
     def _send(self, frame, is_answer: bool) -> bool:
         """Queue a frame whole or drop it whole (its seq is spent: the host sees the gap)."""

@@ -116,10 +116,18 @@ class PtyTwin:
     ...     link = SerialLink("/tmp/peter"); link.open()
     """
 
-    def __init__(self, robot: Robot, seed: int = 0, *, link_path: str | Path | None = None,
-                 clock: Clock | None = None, reset_on_open: bool = False,
-                 reset_delay_s: float = 0.25, firmware_args: dict | None = None,
-                 sim: SimulatedRobot | None = None) -> None:
+    def __init__(
+        self,
+        robot: Robot,
+        seed: int = 0,
+        *,
+        link_path: str | Path | None = None,
+        clock: Clock | None = None,
+        reset_on_open: bool = False,
+        reset_delay_s: float = 0.25,
+        firmware_args: dict | None = None,
+        sim: SimulatedRobot | None = None,
+    ) -> None:
         self.robot = robot
         self.clock = clock if clock is not None else RealClock()
         self.sim = sim if sim is not None else SimulatedRobot(robot, seed, t0_s=self.clock.now())
@@ -143,7 +151,7 @@ class PtyTwin:
         self._partial = {"rx": bytearray(), "tx": bytearray()}  # a line cut between reads
 
     # ------------------------------------------------------------------ life cycle
-    def start(self) -> "PtyTwin":
+    def start(self) -> PtyTwin:
         """Open the pty (and the symlink), start the loop; returns self."""
         with self._lock:
             if self._thread is not None:
@@ -168,7 +176,7 @@ class PtyTwin:
                 except OSError:
                     pass
 
-    def __enter__(self) -> "PtyTwin":
+    def __enter__(self) -> PtyTwin:
         return self.start()
 
     def __exit__(self, *exc) -> None:

@@ -43,8 +43,8 @@ metres, angles in radians (SI), as everywhere inside softtwin.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, fields, replace
-from typing import Sequence
 
 import numpy as np
 
@@ -174,6 +174,7 @@ class LimitEvent:
 
 # ----------------------------------------------------------------------------- sensor models
 
+
 class _Models:
     """The sensor models of :mod:`softtwin.twin.sensors`, one seeded stream per sensor.
 
@@ -189,16 +190,17 @@ class _Models:
         known = {f.name for f in fields(SensorParams)}
         self.params = SensorParams.from_table({k: v for k, v in table.items() if k in known})
         self.tof_model = TofModel(self.params)
-        self.tof_model_outliers = TofModel(replace(
-            self.params, tof_outlier_prob=min(1.0, 10.0 * self.params.tof_outlier_prob)))
+        self.tof_model_outliers = TofModel(
+            replace(self.params, tof_outlier_prob=min(1.0, 10.0 * self.params.tof_outlier_prob))
+        )
         self.imu_model = ImuModel(self.params)
         self.tof_rate_hz = self.params.tof_rate_hz
         self.imu_rate_hz = self.params.imu_rate_hz
         M = robot.n_modules
         kids = np.random.SeedSequence([int(seed), 0x50F7]).spawn(3 * M + 2)
         self.tof_rng = [np.random.default_rng(k) for k in kids[:M]]
-        self.imu_rng = [np.random.default_rng(k) for k in kids[M:2 * M]]
-        self.tof_time_rng = [np.random.default_rng(k) for k in kids[2 * M:3 * M]]
+        self.imu_rng = [np.random.default_rng(k) for k in kids[M : 2 * M]]
+        self.tof_time_rng = [np.random.default_rng(k) for k in kids[2 * M : 3 * M]]
         self.timing_rng = np.random.default_rng(kids[3 * M])
         self.imu_bias = self.imu_model.draw_bias(M, np.random.default_rng(kids[3 * M + 1]))
 
@@ -217,6 +219,7 @@ class _Models:
 
 
 # ----------------------------------------------------------------------------- the robot
+
 
 class SimulatedRobot:
     """A pneumatic soft robot in simulation: plant + true geometry + sensors.
@@ -260,11 +263,18 @@ class SimulatedRobot:
     >>> sim.step(1.0); sim.truth().p_tip                                       # doctest: +SKIP
     """
 
-    def __init__(self, robot: Robot, seed: int | None = 0, *,
-                 skew: float | Sequence[float] | None = None, payload_g: float | None = None,
-                 sag_deg_per_g: float | None = None, t0_s: float = 0.0,
-                 actuator_params: ActuatorParams | Sequence[ActuatorParams] | None = None,
-                 imu_every_sample: bool = False) -> None:
+    def __init__(
+        self,
+        robot: Robot,
+        seed: int | None = 0,
+        *,
+        skew: float | Sequence[float] | None = None,
+        payload_g: float | None = None,
+        sag_deg_per_g: float | None = None,
+        t0_s: float = 0.0,
+        actuator_params: ActuatorParams | Sequence[ActuatorParams] | None = None,
+        imu_every_sample: bool = False,
+    ) -> None:
         self.robot = robot
         self.geo = kin.Geometry.of(robot)
         twin = robot.table("twin")
@@ -329,8 +339,7 @@ class SimulatedRobot:
         vent = np.asarray(vent, bool).reshape(-1)
         N = self.geo.n_actuators
         if inflate.size != N or vent.size != N:
-            raise ValueError(f"set_valves: expected {N} inflate and vent states, "
-                             f"got {inflate.size} and {vent.size}")
+            raise ValueError(f"set_valves: expected {N} inflate and vent states, got {inflate.size} and {vent.size}")
         both = np.flatnonzero(inflate & vent)
         if both.size:
             raise ValueError(f"set_valves: both valves of actuator(s) {both.tolist()} open")
@@ -612,9 +621,11 @@ class SimulatedRobot:
             h = 0.5 * th
             b = 0.5 * (1.0 - h * h / 6.0 if h < 1e-4 else math.sin(h) / h) ** 2
             wx, wy = -ky, kx
-            R = [[1 - b * wy * wy, b * wx * wy, a * wy],
-                 [b * wx * wy, 1 - b * wx * wx, -a * wx],
-                 [-a * wy, a * wx, 1 - b * (wx * wx + wy * wy)]]
+            R = [
+                [1 - b * wy * wy, b * wx * wy, a * wy],
+                [b * wx * wy, 1 - b * wx * wx, -a * wx],
+                [-a * wy, a * wx, 1 - b * (wx * wx + wy * wy)],
+            ]
             c = float(self.skew[i])
             if c == 0.0:
                 I, J = b, a  # (1 - cos th) / th^2, sin(th) / th
@@ -704,8 +715,7 @@ class SimulatedRobot:
             return None
         last = self._imu_last[m]
         if fault == "freeze" and last is not None:
-            r = ImuReading(m + 1, t, last.roll_rad, last.pitch_rad, last.calib, last.status,
-                           true_r, true_p)
+            r = ImuReading(m + 1, t, last.roll_rad, last.pitch_rad, last.calib, last.status, true_r, true_p)
         elif fault == "no_sensor":
             r = ImuReading(m + 1, t, 0.0, 0.0, 0, _IMU_NO_SENSOR, true_r, true_p)
         else:

@@ -38,8 +38,8 @@ are relative to a calibration pose, so they cannot show it). These are choices, 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
-from typing import Mapping
 
 import numpy as np
 
@@ -108,7 +108,7 @@ class SensorParams:
             raise ValueError("sensors.tof_jitter_s: too large for the rate (intervals would go negative)")
 
     @classmethod
-    def from_table(cls, table: Mapping[str, float] | None) -> "SensorParams":
+    def from_table(cls, table: Mapping[str, float] | None) -> SensorParams:
         """From a robot TOML ``[sensors]`` table (missing keys take the defaults).
 
         Parameters

@@ -24,8 +24,16 @@ import numpy as np
 
 from .. import kinematics as kin
 from ..model.rotations import quaternion_from_matrix
-from .scene import (ACTUATOR_COLORS, ACTUATOR_THICKNESS_M, DISC_THICKNESS_M, TARGET_COLOR, TARGET_DIAMETER_M,
-                    actuator_colors, disc_color, scene_geometry)
+from .scene import (
+    ACTUATOR_COLORS,
+    ACTUATOR_THICKNESS_M,
+    DISC_THICKNESS_M,
+    TARGET_COLOR,
+    TARGET_DIAMETER_M,
+    actuator_colors,
+    disc_color,
+    scene_geometry,
+)
 
 __all__ = [
     "FOXGLOVE_SCHEMAS",
@@ -44,25 +52,23 @@ LINE_LIST = 2
 
 _NUM = {"type": "number"}
 _TIME = {
-    "type": "object", "title": "time",
-    "properties": {"sec": {"type": "integer", "minimum": 0},
-                   "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
+    "type": "object",
+    "title": "time",
+    "properties": {
+        "sec": {"type": "integer", "minimum": 0},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+    },
 }
 _DURATION = {
-    "type": "object", "title": "duration",
-    "properties": {"sec": {"type": "integer"},
-                   "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
+    "type": "object",
+    "title": "duration",
+    "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
 }
-_FVEC3 = {"title": "foxglove.Vector3", "type": "object",
-          "properties": {"x": _NUM, "y": _NUM, "z": _NUM}}
-_FPOINT3 = {"title": "foxglove.Point3", "type": "object",
-            "properties": {"x": _NUM, "y": _NUM, "z": _NUM}}
-_FQUAT = {"title": "foxglove.Quaternion", "type": "object",
-          "properties": {"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM}}
-_FPOSE = {"title": "foxglove.Pose", "type": "object",
-          "properties": {"position": _FVEC3, "orientation": _FQUAT}}
-_FCOLOR = {"title": "foxglove.Color", "type": "object",
-           "properties": {"r": _NUM, "g": _NUM, "b": _NUM, "a": _NUM}}
+_FVEC3 = {"title": "foxglove.Vector3", "type": "object", "properties": {"x": _NUM, "y": _NUM, "z": _NUM}}
+_FPOINT3 = {"title": "foxglove.Point3", "type": "object", "properties": {"x": _NUM, "y": _NUM, "z": _NUM}}
+_FQUAT = {"title": "foxglove.Quaternion", "type": "object", "properties": {"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM}}
+_FPOSE = {"title": "foxglove.Pose", "type": "object", "properties": {"position": _FVEC3, "orientation": _FQUAT}}
+_FCOLOR = {"title": "foxglove.Color", "type": "object", "properties": {"r": _NUM, "g": _NUM, "b": _NUM, "a": _NUM}}
 
 #: Foxglove's schemas (the subset of fields softtwin writes, same names and layout).
 FOXGLOVE_SCHEMAS: dict[str, dict] = {
@@ -89,46 +95,85 @@ FOXGLOVE_SCHEMAS: dict[str, dict] = {
         "description": "An update to the entities displayed in a 3D scene",
         "type": "object",
         "properties": {
-            "deletions": {"type": "array", "items": {
-                "title": "foxglove.SceneEntityDeletion", "type": "object",
-                "properties": {"timestamp": _TIME, "type": {"type": "integer"},
-                               "id": {"type": "string"}}}},
-            "entities": {"type": "array", "items": {
-                "title": "foxglove.SceneEntity", "type": "object",
-                "properties": {
-                    "timestamp": _TIME,
-                    "frame_id": {"type": "string"},
-                    "id": {"type": "string"},
-                    "lifetime": _DURATION,
-                    "frame_locked": {"type": "boolean"},
-                    "metadata": {"type": "array", "items": {
-                        "title": "foxglove.KeyValuePair", "type": "object",
-                        "properties": {"key": {"type": "string"}, "value": {"type": "string"}}}},
-                    "cylinders": {"type": "array", "items": {
-                        "title": "foxglove.CylinderPrimitive", "type": "object",
-                        "properties": {"pose": _FPOSE, "size": _FVEC3, "bottom_scale": _NUM,
-                                       "top_scale": _NUM, "color": _FCOLOR}}},
-                    "spheres": {"type": "array", "items": {
-                        "title": "foxglove.SpherePrimitive", "type": "object",
-                        "properties": {"pose": _FPOSE, "size": _FVEC3, "color": _FCOLOR}}},
-                    "lines": {"type": "array", "items": {
-                        "title": "foxglove.LinePrimitive", "type": "object",
-                        "properties": {
-                            "type": {"type": "integer", "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST"},
-                            "pose": _FPOSE, "thickness": _NUM,
-                            "scale_invariant": {"type": "boolean"},
-                            "points": {"type": "array", "items": _FPOINT3},
-                            "color": _FCOLOR,
-                            "colors": {"type": "array", "items": _FCOLOR},
-                            "indices": {"type": "array", "items": {"type": "integer", "minimum": 0}},
-                        }}},
-                }}},
+            "deletions": {
+                "type": "array",
+                "items": {
+                    "title": "foxglove.SceneEntityDeletion",
+                    "type": "object",
+                    "properties": {"timestamp": _TIME, "type": {"type": "integer"}, "id": {"type": "string"}},
+                },
+            },
+            "entities": {
+                "type": "array",
+                "items": {
+                    "title": "foxglove.SceneEntity",
+                    "type": "object",
+                    "properties": {
+                        "timestamp": _TIME,
+                        "frame_id": {"type": "string"},
+                        "id": {"type": "string"},
+                        "lifetime": _DURATION,
+                        "frame_locked": {"type": "boolean"},
+                        "metadata": {
+                            "type": "array",
+                            "items": {
+                                "title": "foxglove.KeyValuePair",
+                                "type": "object",
+                                "properties": {"key": {"type": "string"}, "value": {"type": "string"}},
+                            },
+                        },
+                        "cylinders": {
+                            "type": "array",
+                            "items": {
+                                "title": "foxglove.CylinderPrimitive",
+                                "type": "object",
+                                "properties": {
+                                    "pose": _FPOSE,
+                                    "size": _FVEC3,
+                                    "bottom_scale": _NUM,
+                                    "top_scale": _NUM,
+                                    "color": _FCOLOR,
+                                },
+                            },
+                        },
+                        "spheres": {
+                            "type": "array",
+                            "items": {
+                                "title": "foxglove.SpherePrimitive",
+                                "type": "object",
+                                "properties": {"pose": _FPOSE, "size": _FVEC3, "color": _FCOLOR},
+                            },
+                        },
+                        "lines": {
+                            "type": "array",
+                            "items": {
+                                "title": "foxglove.LinePrimitive",
+                                "type": "object",
+                                "properties": {
+                                    "type": {
+                                        "type": "integer",
+                                        "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST",
+                                    },
+                                    "pose": _FPOSE,
+                                    "thickness": _NUM,
+                                    "scale_invariant": {"type": "boolean"},
+                                    "points": {"type": "array", "items": _FPOINT3},
+                                    "color": _FCOLOR,
+                                    "colors": {"type": "array", "items": _FCOLOR},
+                                    "indices": {"type": "array", "items": {"type": "integer", "minimum": 0}},
+                                },
+                            },
+                        },
+                    },
+                },
+            },
         },
     },
 }
 
 
 # --- builders -----------------------------------------------------------------------------------
+
 
 def foxglove_time(t_ns: int) -> dict[str, int]:
     """``{"sec", "nsec"}`` of a time (negative times clamp to 0 s).
@@ -192,8 +237,16 @@ def frame_transforms(pose: kin.Pose, t_ns: int, prefix: str = "") -> list[dict[s
     q = quaternion_from_matrix(np.asarray(pose.R_upper, float))  # (M, 4)
     frames = [(f"platform_{i + 1}", P[i], q[i]) for i in range(P.shape[0])]
     frames.append(("tip", np.asarray(pose.p_tip, float), q[-1]))
-    return [{"timestamp": ts, "parent_frame_id": f"{prefix}world", "child_frame_id": f"{prefix}{name}",
-             "translation": _vec(p), "rotation": _quat(qi)} for name, p, qi in frames]
+    return [
+        {
+            "timestamp": ts,
+            "parent_frame_id": f"{prefix}world",
+            "child_frame_id": f"{prefix}{name}",
+            "translation": _vec(p),
+            "rotation": _quat(qi),
+        }
+        for name, p, qi in frames
+    ]
 
 
 def tip_pose(pose: kin.Pose, t_ns: int, prefix: str = "") -> dict[str, Any]:
@@ -209,12 +262,16 @@ def tip_pose(pose: kin.Pose, t_ns: int, prefix: str = "") -> dict[str, Any]:
         Prepended to the frame id.
     """
     q = quaternion_from_matrix(np.asarray(pose.R_upper, float)[-1])
-    return {"timestamp": foxglove_time(t_ns), "frame_id": f"{prefix}world",
-            "pose": {"position": _vec(np.asarray(pose.p_tip, float)), "orientation": _quat(q)}}
+    return {
+        "timestamp": foxglove_time(t_ns),
+        "frame_id": f"{prefix}world",
+        "pose": {"position": _vec(np.asarray(pose.p_tip, float)), "orientation": _quat(q)},
+    }
 
 
-def scene_update(geo: kin.Geometry, pose: kin.Pose, t_ns: int, target_m=None, valves: str = "",
-                 prefix: str = "") -> dict[str, Any] | None:
+def scene_update(
+    geo: kin.Geometry, pose: kin.Pose, t_ns: int, target_m=None, valves: str = "", prefix: str = ""
+) -> dict[str, Any] | None:
     """A ``foxglove.SceneUpdate`` drawing the robot (one entity, ``robot``).
 
     What is drawn, its sizes and colours: :mod:`softtwin.viz.scene` (a disc at both ends of
@@ -242,11 +299,16 @@ def scene_update(geo: kin.Geometry, pose: kin.Pose, t_ns: int, target_m=None, va
     g = scene_geometry(geo, pose)
     if g is None:
         return None
-    cylinders = [{
-        "pose": {"position": _vec(g.positions_m[k]), "orientation": _quat(g.quaternions[k])},
-        "size": {"x": float(g.diameters_m[k]), "y": float(g.diameters_m[k]), "z": DISC_THICKNESS_M},
-        "bottom_scale": 1.0, "top_scale": 1.0, "color": _color(disc_color(k)),
-    } for k in range(g.n_discs)]
+    cylinders = [
+        {
+            "pose": {"position": _vec(g.positions_m[k]), "orientation": _quat(g.quaternions[k])},
+            "size": {"x": float(g.diameters_m[k]), "y": float(g.diameters_m[k]), "z": DISC_THICKNESS_M},
+            "bottom_scale": 1.0,
+            "top_scale": 1.0,
+            "color": _color(disc_color(k)),
+        }
+        for k in range(g.n_discs)
+    ]
     points, colors = [], []
     for (a, b), rgba in zip(g.segments_m, actuator_colors(valves, g.segments_m.shape[0])):
         points += [_vec(a), _vec(b)]
@@ -254,16 +316,34 @@ def scene_update(geo: kin.Geometry, pose: kin.Pose, t_ns: int, target_m=None, va
     spheres = []
     if target_m is not None:
         d = TARGET_DIAMETER_M
-        spheres.append({"pose": {"position": _vec(np.asarray(target_m, float).reshape(3)),
-                                 "orientation": dict(_IDENTITY["orientation"])},
-                        "size": {"x": d, "y": d, "z": d}, "color": _color(TARGET_COLOR)})
+        spheres.append(
+            {
+                "pose": {
+                    "position": _vec(np.asarray(target_m, float).reshape(3)),
+                    "orientation": dict(_IDENTITY["orientation"]),
+                },
+                "size": {"x": d, "y": d, "z": d},
+                "color": _color(TARGET_COLOR),
+            }
+        )
     entity = {
-        "timestamp": foxglove_time(t_ns), "frame_id": f"{prefix}world", "id": "robot",
-        "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False,
+        "timestamp": foxglove_time(t_ns),
+        "frame_id": f"{prefix}world",
+        "id": "robot",
+        "lifetime": {"sec": 0, "nsec": 0},
+        "frame_locked": False,
         "cylinders": cylinders,
-        "lines": [{"type": LINE_LIST, "pose": {k: dict(v) for k, v in _IDENTITY.items()},
-                   "thickness": ACTUATOR_THICKNESS_M, "scale_invariant": False, "points": points,
-                   "color": _color(ACTUATOR_COLORS["-"]), "colors": colors}],
+        "lines": [
+            {
+                "type": LINE_LIST,
+                "pose": {k: dict(v) for k, v in _IDENTITY.items()},
+                "thickness": ACTUATOR_THICKNESS_M,
+                "scale_invariant": False,
+                "points": points,
+                "color": _color(ACTUATOR_COLORS["-"]),
+                "colors": colors,
+            }
+        ],
         "spheres": spheres,
     }
     return {"deletions": [], "entities": [entity]}

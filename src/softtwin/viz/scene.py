@@ -107,8 +107,12 @@ def scene_geometry(geo: kin.Geometry, pose: kin.Pose) -> SceneGeometry | None:
     p_lo = np.asarray(pose.p_lower, float)
     R_up = np.asarray(pose.R_upper, float)
     R_lo = np.asarray(pose.R_lower, float)
-    if not (np.all(np.isfinite(p_up)) and np.all(np.isfinite(p_lo))
-            and np.all(np.isfinite(R_up)) and np.all(np.isfinite(R_lo))):
+    if not (
+        np.all(np.isfinite(p_up))
+        and np.all(np.isfinite(p_lo))
+        and np.all(np.isfinite(R_up))
+        and np.all(np.isfinite(R_lo))
+    ):
         return None
     M = geo.n_modules
     positions = np.stack([p_lo, p_up], axis=1).reshape(2 * M, 3)  # B_1, U_1, B_2, U_2, ...
@@ -118,10 +122,13 @@ def scene_geometry(geo: kin.Geometry, pose: kin.Pose) -> SceneGeometry | None:
     for i in range(M):
         anchors = geo.anchors(i)  # (n_i, 3) in the platform frames
         segments.append(np.stack([p_lo[i] + anchors @ R_lo[i].T, p_up[i] + anchors @ R_up[i].T], axis=1))
-    return SceneGeometry(positions_m=positions, quaternions=quaternion_from_matrix(rotations),
-                         diameters_m=2.0 * (radii + DISC_MARGIN_M),
-                         segments_m=np.concatenate(segments, axis=0),
-                         tip_m=np.asarray(pose.p_tip, float).reshape(3))
+    return SceneGeometry(
+        positions_m=positions,
+        quaternions=quaternion_from_matrix(rotations),
+        diameters_m=2.0 * (radii + DISC_MARGIN_M),
+        segments_m=np.concatenate(segments, axis=0),
+        tip_m=np.asarray(pose.p_tip, float).reshape(3),
+    )
 
 
 def disc_color(k: int) -> tuple[float, float, float, float]:
