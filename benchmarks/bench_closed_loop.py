@@ -37,10 +37,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
-from softtwin import kinematics as kin  # noqa: E402
+from softtwin.model import kinematics as kin  # noqa: E402
 from softtwin.model.actuator import ActuatorParams  # noqa: E402
+from softtwin.model.robot import load_robot  # noqa: E402
 from softtwin.move import TARE_S, SimSession  # noqa: E402
-from softtwin.robot import load_robot  # noqa: E402
 
 
 def targets_for(geo, seed: int, moves: int, platform: int | None):

@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
 from softtwin import experiment as ex  # noqa: E402
-from softtwin.robot import load_robot  # noqa: E402
+from softtwin.model.robot import load_robot  # noqa: E402
 
 
 def main() -> None:

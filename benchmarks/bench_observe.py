@@ -26,10 +26,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
-from softtwin import kinematics as kin  # noqa: E402
+from softtwin.estimation.observers import make_observer  # noqa: E402
 from softtwin.evaluation import lengths_trajectory  # noqa: E402
-from softtwin.observers import make_observer  # noqa: E402
-from softtwin.robot import load_robot, robot_from_dict  # noqa: E402
+from softtwin.model import kinematics as kin  # noqa: E402
+from softtwin.model.robot import load_robot, robot_from_dict  # noqa: E402
 from softtwin.sensorlog import format_sensor_csv  # noqa: E402
 
 

@@ -21,9 +21,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
+from softtwin.estimation.observers import make_observer  # noqa: E402
 from softtwin.evaluation import format_table, observer_accuracy, synthetic_run  # noqa: E402
-from softtwin.observers import make_observer  # noqa: E402
-from softtwin.robot import load_robot  # noqa: E402
+from softtwin.model.robot import load_robot  # noqa: E402
 
 
 def main() -> None:
@@ -58,8 +58,8 @@ def plot(robot, folder: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from softtwin.estimation.filters import GatedKalmanFilter, KalmanFilter
     from softtwin.evaluation import run_filter, zero_phase_reference
-    from softtwin.filters import GatedKalmanFilter, KalmanFilter
     from softtwin.peterdata import load_step_responses
 
     folder.mkdir(parents=True, exist_ok=True)

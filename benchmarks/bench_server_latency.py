@@ -221,7 +221,7 @@ def bench_safety(repeats: int = 8) -> dict:
     import numpy as np
     from websockets.sync.client import connect
 
-    from softtwin.kinematics import Geometry, fk_lengths
+    from softtwin.model.kinematics import Geometry, fk_lengths
     from softtwin.serve import build_parser, serve_async
 
     args = build_parser().parse_args(["serve", "--sim", "--port", "0", "--no-record", "--log-level", "ERROR"])

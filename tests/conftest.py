@@ -14,7 +14,7 @@ def peter_data_dir() -> Path:
 
 @pytest.fixture
 def peter():
-    from softtwin.robot import load_robot
+    from softtwin.model.robot import load_robot
 
     return load_robot(ROBOTS / "peter.toml")
 

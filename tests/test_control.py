@@ -7,7 +7,6 @@ import math
 import numpy as np
 import pytest
 
-from softtwin import kinematics as kin
 from softtwin.control import (
     ActuatorModel,
     ClosedLoop,
@@ -17,6 +16,7 @@ from softtwin.control import (
     observation_covariance,
     solve_target,
 )
+from softtwin.model import kinematics as kin
 from softtwin.model.actuator import ActuatorParams, Plant, Valve
 from softtwin.move import SimSession
 
@@ -45,7 +45,7 @@ def run_until_valves_open(session, max_s=2.0):
 
 @pytest.fixture(scope="module")
 def robot():
-    from softtwin.robot import default_robot_path, load_robot
+    from softtwin.model.robot import default_robot_path, load_robot
 
     return load_robot(default_robot_path())
 
@@ -278,7 +278,7 @@ class _Recorder:
         self.calls = []
 
     def _ok(self, *call):
-        from softtwin.link import CommandResult
+        from softtwin.serial.link import CommandResult
 
         self.calls.append(call)
         return CommandResult(True)
@@ -294,7 +294,7 @@ class _Recorder:
 
 
 def _still_estimate(robot, lengths, t=0.0, valid=True):
-    from softtwin.observers import Estimate
+    from softtwin.estimation.observers import Estimate
 
     geo = kin.Geometry.of(robot)
     pose = kin.fk_lengths(geo, np.asarray(lengths, float))
@@ -477,7 +477,7 @@ def test_four_actuator_modules_get_no_room_along_the_mode_no_sensor_sees():
     past length_max on this sequence while the room applied to every module)."""
     from pathlib import Path
 
-    from softtwin.robot import load_robot
+    from softtwin.model.robot import load_robot
 
     robot = load_robot(Path(__file__).resolve().parents[1] / "robots" / "square-4.toml")
     geo = kin.Geometry.of(robot)
@@ -538,7 +538,7 @@ def test_a_measured_weaker_actuator_is_not_held_back_by_the_model_running_ahead(
 def _square4():
     from pathlib import Path
 
-    from softtwin.robot import load_robot
+    from softtwin.model.robot import load_robot
 
     return load_robot(Path(__file__).resolve().parents[1] / "robots" / "square-4.toml")
 

@@ -3,8 +3,8 @@ import math
 import numpy as np
 import pytest
 
+from softtwin.estimation.filters import ACCEPTED, MM2, REJECTED, STEP, GatedKalmanFilter, KalmanFilter
 from softtwin.evaluation import compare_filters
-from softtwin.filters import ACCEPTED, MM2, REJECTED, STEP, GatedKalmanFilter, KalmanFilter
 
 
 def test_the_papers_filter_follows_its_recursion_by_hand():

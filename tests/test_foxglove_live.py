@@ -13,10 +13,10 @@ pytest.importorskip("foxglove", exc_type=ImportError, reason="foxglove-sdk is no
 
 from websockets.sync.client import connect  # noqa: E402
 
-from softtwin import kinematics as kin  # noqa: E402
+from softtwin.estimation.observers import Estimate  # noqa: E402
 from softtwin.foxglove_live import TOPICS, FoxgloveLive  # noqa: E402
-from softtwin.observers import Estimate  # noqa: E402
-from softtwin.robot import default_robot_path, load_robot  # noqa: E402
+from softtwin.model import kinematics as kin  # noqa: E402
+from softtwin.model.robot import default_robot_path, load_robot  # noqa: E402
 
 #: what foxglove-sdk 0.30 speaks (it refuses the older "foxglove.websocket.v1" with HTTP 400)
 SUBPROTOCOL = "foxglove.sdk.v1"

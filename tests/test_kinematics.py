@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from softtwin import kinematics as kin
-from softtwin.robot import load_robot, parse_robot
+from softtwin.model import kinematics as kin
+from softtwin.model.robot import load_robot, parse_robot
 
 ROBOTS = Path(__file__).resolve().parents[1] / "robots"
 

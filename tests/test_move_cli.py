@@ -7,14 +7,14 @@ import json
 import numpy as np
 import pytest
 
-from softtwin import kinematics as kin
 from softtwin.cli import main
+from softtwin.model import kinematics as kin
 
 KEYS = {"reached", "time_s", "true_error_mm", "observed_error_mm", "pulses", "mode", "reason"}
 
 
 def _target_mm(lengths_mm) -> str:
-    from softtwin.robot import default_robot_path, load_robot
+    from softtwin.model.robot import default_robot_path, load_robot
 
     geo = kin.Geometry.of(load_robot(default_robot_path()))
     p = kin.fk_lengths(geo, np.asarray(lengths_mm, float) * 1e-3).p_tip * 1e3
@@ -119,8 +119,8 @@ def test_run_for_ends_when_less_than_a_nanosecond_is_left():
     """The virtual clock counts whole ns: a sub-ns remainder must not loop for ever."""
     import signal
 
+    from softtwin.model.robot import default_robot_path, load_robot
     from softtwin.move import SimSession
-    from softtwin.robot import default_robot_path, load_robot
 
     s = SimSession(load_robot(default_robot_path()), seed=0, preroll_s=0.0)
     signal.signal(signal.SIGALRM, lambda *_: (_ for _ in ()).throw(TimeoutError("run_for did not return")))
@@ -142,8 +142,8 @@ def test_a_vent_cut_short_by_a_stop_leaves_no_room_the_firmware_lacks():
     """Regression (fault 10): the loop counts a pulse whole when it sends it, so a vent cut short
     by a stop gave back room the firmware never had; SimSession did not sync the loop's fill
     budget from STA as the server does, and the next INF was refused (NAK LIMIT)."""
+    from softtwin.model.robot import default_robot_path, load_robot
     from softtwin.move import SimSession
-    from softtwin.robot import default_robot_path, load_robot
 
     robot = load_robot(default_robot_path())
     geo = kin.Geometry.of(robot)
@@ -165,8 +165,8 @@ def test_set_geometry_applies_an_edit_as_the_server_does():
     """SimSession.set_geometry: validated like the server's set_geometry, refused while moving or
     for other actuators; a new observer (primed: the pose stays known) and a new loop; the twin
     keeps the physical robot."""
+    from softtwin.model.robot import RobotError, default_robot_path, load_robot
     from softtwin.move import SimSession
-    from softtwin.robot import RobotError, default_robot_path, load_robot
 
     robot = load_robot(default_robot_path())
     geo = kin.Geometry.of(robot)
@@ -202,8 +202,8 @@ def test_set_geometry_applies_an_edit_as_the_server_does():
 
 def test_an_edit_that_lowers_length_max_below_an_actuator_lets_the_next_move_vent_it_back():
     """Not a sensor fault: the actuator really is longer than the new limit; the loop vents it."""
+    from softtwin.model.robot import default_robot_path, load_robot
     from softtwin.move import SimSession
-    from softtwin.robot import default_robot_path, load_robot
 
     robot = load_robot(default_robot_path())
     # venting 11.5 mm down to the vent floor of a freshly stretched actuator, which a vent only
@@ -221,8 +221,8 @@ def test_an_edit_that_lowers_length_max_below_an_actuator_lets_the_next_move_ven
 
 
 def test_a_new_observer_after_an_edit_starts_from_the_filtered_heights_not_one_raw_reading():
+    from softtwin.model.robot import default_robot_path, load_robot
     from softtwin.move import SimSession
-    from softtwin.robot import default_robot_path, load_robot
 
     robot = load_robot(default_robot_path())
     s = SimSession(robot, seed=4, preroll_s=2.0)

@@ -3,10 +3,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from softtwin import kinematics as kin
+from softtwin.estimation.observers import OBSERVERS, make_observer
 from softtwin.evaluation import lengths_trajectory
-from softtwin.observers import OBSERVERS, make_observer
-from softtwin.robot import load_robot
+from softtwin.model import kinematics as kin
+from softtwin.model.robot import load_robot
 
 ROBOTS = Path(__file__).resolve().parents[1] / "robots"
 

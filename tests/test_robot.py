@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 
-from softtwin.robot import MM, RobotError, load_robot, parse_robot, robot_from_dict
+from softtwin.model.robot import MM, RobotError, load_robot, parse_robot, robot_from_dict
 
 ROBOTS = Path(__file__).resolve().parents[1] / "robots"
 
@@ -111,7 +111,7 @@ def test_the_sane_ranges_are_the_schema_s():
     with the schema, the server with robot.py)."""
     import json
 
-    from softtwin.robot import SANE_MM
+    from softtwin.model.robot import SANE_MM
 
     schema = json.loads((Path(__file__).resolve().parents[1] / "protocol" / "ws" / "schema.json").read_text())
     props = {**schema["$defs"]["module"]["properties"], **schema["$defs"]["robot_description"]["properties"]}

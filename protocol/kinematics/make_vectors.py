@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Write ``vectors.json``: forward-kinematics test vectors computed by ``softtwin.kinematics``.
+"""Write ``vectors.json``: forward-kinematics test vectors computed by ``softtwin.model.kinematics``.
 
 The server's constant-curvature kinematics (``fk_lengths``) is the reference; the web client's
 copy (``web/src/kinematics.ts``, which draws the ghost, the draft preview and the workspace)
@@ -32,12 +32,12 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
 try:
-    from softtwin import kinematics as kin
-    from softtwin.robot import MM, robot_from_dict
+    from softtwin.model import kinematics as kin
+    from softtwin.model.robot import MM, robot_from_dict
 except ImportError:  # a checkout without the package installed
     sys.path.insert(0, str(REPO / "src"))
-    from softtwin import kinematics as kin
-    from softtwin.robot import MM, robot_from_dict
+    from softtwin.model import kinematics as kin
+    from softtwin.model.robot import MM, robot_from_dict
 
 VERSION = 1
 #: what a client must reproduce [mm] (double precision gives about 1e-12 mm)
@@ -56,7 +56,7 @@ MODULE_KEYS = (
 
 SCHEMA = (
     "Forward-kinematics test vectors of the constant-curvature model (docs/design.md), computed by "
-    "softtwin.kinematics.fk_lengths. Frame: the robot's world frame, Z up, +X towards actuator 0 of "
+    "softtwin.model.kinematics.fk_lengths. Frame: the robot's world frame, Z up, +X towards actuator 0 of "
     "module 1; lengths and positions in mm, directions as unit vectors, rotations row-major "
     "(R[r][c], columns = the platform frame's axes in the world). Top level: 'schema' (this text), "
     "'version', 'tolerance_mm' (how close an implementation must come), 'robots': a list of "

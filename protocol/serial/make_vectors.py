@@ -66,7 +66,7 @@ ROBOT = {
 
 
 def crc16(data: bytes) -> int:
-    """CRC-16/CCITT-FALSE, bit by bit (independent of softtwin.protocol)."""
+    """CRC-16/CCITT-FALSE, bit by bit (independent of softtwin.serial.protocol)."""
     crc = 0xFFFF
     for byte in data:
         crc ^= byte << 8

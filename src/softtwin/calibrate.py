@@ -61,10 +61,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .model.actuator import ActuatorParams, Valve, linear_model_mm, replay
-from .peterdata import CameraHeights, LineIssue, StepResponseLog, load_camera_heights, load_step_response
-from .protocol import VENT_RATIO
-from .twin.sensors import SensorParams
+from softtwin.model.actuator import ActuatorParams, Valve, linear_model_mm, replay
+from softtwin.peterdata import CameraHeights, LineIssue, StepResponseLog, load_camera_heights, load_step_response
+from softtwin.serial.protocol import VENT_RATIO
+from softtwin.twin.sensors import SensorParams
 
 __all__ = [
     "PreparedLog",
@@ -1047,7 +1047,7 @@ def simulate_log(
     name : str
         The log's name.
     """
-    from .twin.sensors import TofModel
+    from softtwin.twin.sensors import TofModel
 
     tof = TofModel(sensors)
     t = tof.sample_times(0.5, t_end_s, rng)
@@ -1316,7 +1316,7 @@ def plot_calibration(c: Calibration, prefix: str | Path, cameras: Sequence[Camer
         ax[1].legend(fontsize=8)
     iv = np.concatenate([np.diff(lg.t_s) for lg in c.logs if lg.t_s.size > 2])
     iv = iv[(iv > 0.12) & (iv < 0.16)] * 1e3
-    from .twin.sensors import TofModel
+    from softtwin.twin.sensors import TofModel
 
     sim = np.diff(TofModel(c.sensors).sample_times(0, 600, np.random.default_rng(0))) * 1e3
     bins = np.arange(136, 149, 0.5)

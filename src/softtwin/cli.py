@@ -9,13 +9,13 @@ import sys
 import tempfile
 from pathlib import Path
 
-from . import __version__
+from softtwin import __version__
 
 
 def _observe(args) -> int:
-    from .observers import make_observer
-    from .robot import load_robot
-    from .sensorlog import format_pose_csv, read_sensor_csv
+    from softtwin.estimation.observers import make_observer
+    from softtwin.model.robot import load_robot
+    from softtwin.sensorlog import format_pose_csv, read_sensor_csv
 
     robot = load_robot(args.robot)
     observer = make_observer(args.observer, robot, args.tare_s)
@@ -86,7 +86,7 @@ def join_negative_values(argv, options) -> list[str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .observers import DEFAULT_OBSERVER, OBSERVERS
+    from softtwin.estimation.observers import DEFAULT_OBSERVER, OBSERVERS
 
     parser = argparse.ArgumentParser(
         prog="softtwin",
@@ -165,8 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     argv : list of str, optional
         The arguments (default ``sys.argv[1:]``).
     """
-    from .robot import RobotError
-    from .sensorlog import LogError
+    from softtwin.model.robot import RobotError
+    from softtwin.sensorlog import LogError
 
     _EXTRA_COMMANDS[:] = _register_extras()
     parser = build_parser()

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import kinematics as kin
+from softtwin.model import kinematics as kin
 
 TABLE_ROWS = ("X", "Y", "Global", "Z", "3D")
 TABLE_KEYS = ("mae", "rmse", "std", "max", "q1", "q3")
@@ -294,7 +294,7 @@ def synthetic_run(robot, duration_s: float = 60.0, seed: int = 0, skew=None, rea
     truth : kinematics.Pose
         True pose at every row time.
     """
-    from .twin.sensors import ImuModel, SensorParams, TofModel
+    from softtwin.twin.sensors import ImuModel, SensorParams, TofModel
 
     geo = kin.Geometry.of(robot)
     M = geo.n_modules
@@ -339,7 +339,7 @@ def observer_accuracy(
     robot : Robot
         The description.
     observer : str
-        A name of :data:`softtwin.observers.OBSERVERS`.
+        A name of :data:`softtwin.estimation.observers.OBSERVERS`.
     duration_s : float [s]
         Length of the run.
     period_s : float [s]
@@ -357,7 +357,7 @@ def observer_accuracy(
         :func:`error_table` of the tip.
     samples : int
     """
-    from .observers import make_observer
+    from softtwin.estimation.observers import make_observer
 
     t, tof, roll, pitch, truth = synthetic_run(robot, duration_s, seed)
     pose, _ = make_observer(observer, robot, tare_s).observe(t, tof, roll, pitch)

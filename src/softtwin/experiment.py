@@ -15,7 +15,7 @@ and reports MAE, RMSE, std, max, Q1 and Q3 of the X, Y and "Global" (horizontal)
   inverse :func:`~softtwin.model.actuator.pulse_for_elongation` says brings the actuator to where
   the target will be one period later). This is "the robot moving", not the subject: the
   observer is.
-- **the observer** (:func:`softtwin.observers.make_observer`) runs on the telemetry samples,
+- **the observer** (:func:`softtwin.estimation.observers.make_observer`) runs on the telemetry samples,
   in the order of their firmware sample times, with those times; it is sampled every
   ``period_s`` of host time against the twin's true tip position (the "motion capture").
   A warm-up (``warmup_s``, at rest then moving to the trajectory's start) precedes the
@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .robot import Robot, default_robot_path, load_robot
+from softtwin.model.robot import Robot, default_robot_path, load_robot
 
 # The twin, the link and the observers are imported when an experiment runs, so that
 # ``softtwin --help`` (which imports every subcommand's module) stays fast.
@@ -133,7 +133,7 @@ class _Tracker:
         self.pulse_max_s = dev.info.pulse_max_s if dev.info else 2.0
 
     def step(self, t: float) -> None:
-        from .model.actuator import Valve, pulse_for_elongation
+        from softtwin.model.actuator import Valve, pulse_for_elongation
 
         L = self.sim.lengths()
         goal = self.target(t + CONTROL_PERIOD_S)  # where the target will be one period on
@@ -168,7 +168,7 @@ class _Feeder:
     """
 
     def __init__(self, observers: dict, n_modules: int):
-        from .link import ImuSample, TofSample
+        from softtwin.serial.link import ImuSample, TofSample
 
         self._tof, self._imu = TofSample, ImuSample
         self.observers = observers
@@ -249,7 +249,7 @@ def run_experiment(
     ----------
     robot : Robot
     observer : str, optional
-        A name of :data:`softtwin.observers.OBSERVERS` (default: the default observer).
+        A name of :data:`softtwin.estimation.observers.OBSERVERS` (default: the default observer).
     duration_s : float [s]
         Evaluated window (after the warm-up).
     period_s : float [s]
@@ -264,7 +264,7 @@ def run_experiment(
     ExperimentResult
     """
     if observer is None:
-        from .observers import DEFAULT_OBSERVER as observer
+        from softtwin.estimation.observers import DEFAULT_OBSERVER as observer
     return run_experiments(robot, (observer,), duration_s, period_s, seed, **kw)[observer]
 
 
@@ -304,12 +304,12 @@ def run_experiments(
     dict
         observer name -> :class:`ExperimentResult`.
     """
-    from . import evaluation as ev
-    from .kinematics import Geometry
-    from .observers import OBSERVERS, make_observer
-    from .twin.clock import VirtualClock
-    from .twin.device import VirtualDevice
-    from .twin.robot import SimulatedRobot
+    from softtwin import evaluation as ev
+    from softtwin.estimation.observers import OBSERVERS, make_observer
+    from softtwin.model.kinematics import Geometry
+    from softtwin.twin.clock import VirtualClock
+    from softtwin.twin.device import VirtualDevice
+    from softtwin.twin.robot import SimulatedRobot
 
     observers = tuple(observers)
     for name in observers:
@@ -429,7 +429,7 @@ def format_result(res: ExperimentResult) -> str:
     res : ExperimentResult
         What :func:`run_experiment` returned.
     """
-    from .evaluation import format_table
+    from softtwin.evaluation import format_table
 
     L_mm = res.robot_length_m * 1e3
     pct = {row: {k: 100.0 * v / L_mm for k, v in vals.items()} for row, vals in res.table.items()}
@@ -535,7 +535,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     subparsers : argparse._SubParsersAction
         What ``ArgumentParser.add_subparsers`` returned.
     """
-    from .observers import DEFAULT_OBSERVER, OBSERVERS
+    from softtwin.estimation.observers import DEFAULT_OBSERVER, OBSERVERS
 
     ap = subparsers.add_parser(
         "experiment",

@@ -36,9 +36,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from . import kinematics as kin
-from .robot import Robot
-from .viz import foxglove as viz
+from softtwin.model import kinematics as kin
+from softtwin.model.robot import Robot
+from softtwin.viz import foxglove as viz
 
 if TYPE_CHECKING:
     import foxglove
@@ -243,7 +243,7 @@ class FoxgloveLive:
 
         Parameters
         ----------
-        estimate : softtwin.observers.Estimate
+        estimate : softtwin.estimation.observers.Estimate
             ``pose`` (unbatched), ``height``, ``roll``, ``pitch``, ``t``, ``valid``.
         robot : Robot, optional
             The description in force (after a geometry edit).

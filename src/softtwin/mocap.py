@@ -49,8 +49,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .evaluation import error_table, format_table
-from .model.rotations import matrix_from_quaternion
+from softtwin.evaluation import error_table, format_table
+from softtwin.model.rotations import matrix_from_quaternion
 
 __all__ = [
     "MocapError",
@@ -778,7 +778,7 @@ def _cmd(args) -> int:
     )
     length = None
     if args.robot:
-        from .robot import load_robot
+        from softtwin.model.robot import load_robot
 
         length = load_robot(args.robot).rest_height()
     print(format_comparison(cmp, length, f"{Path(args.observed).name} vs {body} in {Path(args.take).name}"))

@@ -34,11 +34,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .control import ClosedLoop, MoveStatus, PIDLoop
-from .robot import Robot
+from softtwin.control import ClosedLoop, MoveStatus, PIDLoop
+from softtwin.model.robot import Robot
 
 if TYPE_CHECKING:
-    from .observers import Estimate
+    from softtwin.estimation.observers import Estimate
 
 __all__ = [
     "TARE_S",
@@ -73,13 +73,13 @@ class SensorFeed:
     Parameters
     ----------
     robot : Robot
-    observer : softtwin.observers.Observer, optional
+    observer : softtwin.estimation.observers.Observer, optional
         Default ``make_observer("cc", robot)``.
     """
 
     def __init__(self, robot: Robot, observer=None):
-        from .estimation.health import SensorHealth
-        from .observers import make_observer
+        from softtwin.estimation.health import SensorHealth
+        from softtwin.estimation.observers import make_observer
 
         self.robot = robot
         self.observer = observer if observer is not None else make_observer("cc", robot)
@@ -99,10 +99,10 @@ class SensorFeed:
 
         Parameters
         ----------
-        s : softtwin.link.TofSample or ImuSample or StatusSample
+        s : softtwin.serial.link.TofSample or ImuSample or StatusSample
             One telemetry frame (a ``StatusSample`` is ignored).
         """
-        from .link import ImuSample, TofSample
+        from softtwin.serial.link import ImuSample, TofSample
 
         if isinstance(s, TofSample):
             m = s.module - 1
@@ -136,10 +136,10 @@ class SensorFeed:
         ----------
         robot : Robot
             The new description (the same number of modules).
-        observer : softtwin.observers.Observer, optional
+        observer : softtwin.estimation.observers.Observer, optional
             The new observer (default: one of the same kind for ``robot``).
         """
-        from .observers import OBSERVERS, make_observer
+        from softtwin.estimation.observers import OBSERVERS, make_observer
 
         if robot.n_modules != self.M:
             raise ValueError(f"replace_observer: {robot.n_modules} modules, the feed has {self.M}")
@@ -262,11 +262,11 @@ class SimSession:
         device_args: dict | None = None,
         tare_s: float = TARE_S,
     ):
-        from .observers import make_observer
-        from .server.sim import default_sim_baud, default_sim_tx_buffer
-        from .twin.clock import VirtualClock
-        from .twin.device import VirtualDevice
-        from .twin.robot import SimulatedRobot
+        from softtwin.estimation.observers import make_observer
+        from softtwin.server.sim import default_sim_baud, default_sim_tx_buffer
+        from softtwin.twin.clock import VirtualClock
+        from softtwin.twin.device import VirtualDevice
+        from softtwin.twin.robot import SimulatedRobot
 
         self.robot = robot
         self.clock = VirtualClock()
@@ -326,7 +326,7 @@ class SimSession:
         a new loop built with the same arguments (what it learned is gone; its fill budget
         taken from the firmware's last ``STA``, which the server syncs at every update).
         """
-        from .robot import RobotError, robot_from_dict
+        from softtwin.model.robot import RobotError, robot_from_dict
 
         if self.loop.mode == "moving" or self.loop._active:
             raise RuntimeError("set_geometry: refused while moving (stop first)")
@@ -525,7 +525,7 @@ def run(args) -> int:
     args : argparse.Namespace
         Parsed by the parser of :func:`register`.
     """
-    from .robot import RobotError, default_robot_path, load_robot
+    from softtwin.model.robot import RobotError, default_robot_path, load_robot
 
     def bad(msg: str) -> int:
         print(f"softtwin move: error: {msg}", file=sys.stderr)
@@ -582,7 +582,7 @@ def main(argv: list[str] | None = None) -> int:
     argv : list of str, optional
         The arguments after ``move`` (default ``sys.argv[1:]``).
     """
-    from .cli import join_negative_values
+    from softtwin.cli import join_negative_values
 
     ap = argparse.ArgumentParser(prog="softtwin")
     sub = ap.add_subparsers(dest="command", required=True)

@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 
 # the upstream protocol's: a vent command for N ms of cumulative inflation opens the vent for 3.5 N
-from .protocol import VENT_RATIO
+from softtwin.serial.protocol import VENT_RATIO
 
 __all__ = [
     "LineIssue",

@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 # The Foxglove messages' schemas and builders are in softtwin.viz.foxglove (shared with the live view).
-from .viz.foxglove import FOXGLOVE_SCHEMAS
+from softtwin.viz.foxglove import FOXGLOVE_SCHEMAS
 
 __all__ = [
     "Recorder",

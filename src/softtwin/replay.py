@@ -2,7 +2,7 @@
 
 Reads the sensor rows the server's observer was fed (``/observer/input``; or, in recordings
 without it, every ``/sensors/tof`` and ``/sensors/imu`` frame as its own row), runs the chosen
-observer over them offline (:meth:`softtwin.observers.Observer.observe`, the same numbers as
+observer over them offline (:meth:`softtwin.estimation.observers.Observer.observe`, the same numbers as
 online), and prints the tip trajectory's statistics. When the recording has a reference track
 (``/truth``: the twin's ground truth of a ``--sim`` session) it also prints the paper's error
 table, as ``softtwin experiment`` does (:func:`softtwin.evaluation.error_table`).
@@ -31,8 +31,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from .observers import Observer
-    from .robot import Robot
+    from softtwin.estimation.observers import Observer
+    from softtwin.model.robot import Robot
 
 __all__ = ["register", "run", "main", "replay_file", "ReplayResult"]
 
@@ -51,10 +51,10 @@ class ReplayResult:
         The online estimate at the same rows (``/estimate``), when recorded.
     truth_tip : ndarray (T, 3) [m] or None
         The reference at the same rows (``/truth``), NaN where it has none.
-    robot : softtwin.robot.Robot
+    robot : softtwin.model.robot.Robot
         The (first) robot description.
     observer : str
-        The observer replayed (a name of :data:`softtwin.observers.OBSERVERS`).
+        The observer replayed (a name of :data:`softtwin.estimation.observers.OBSERVERS`).
     source : str
         ``observer/input`` or ``sensors``.
     segments : int
@@ -102,7 +102,7 @@ class ReplayResult:
                 d = np.linalg.norm(self.tip[both] - self.recorded_tip[both], axis=1) * 1e3
                 out["vs_recorded_mm"] = {"mean": float(d.mean()), "max": float(d.max()), "rows": int(both.sum())}
         if self.truth_tip is not None:
-            from .evaluation import error_table
+            from softtwin.evaluation import error_table
 
             both = ok & np.all(np.isfinite(self.truth_tip), axis=1)
             if both.sum() >= 2:
@@ -150,7 +150,7 @@ def replay_file(path: str | Path, observer: str | None = None, robot: Robot | No
     path : str or Path
         The ``.mcap`` file of a ``softtwin serve`` session.
     observer : str, optional
-        A name of :data:`softtwin.observers.OBSERVERS` (default: the one recorded, else the default).
+        A name of :data:`softtwin.estimation.observers.OBSERVERS` (default: the one recorded, else the default).
     robot : Robot, optional
         Use this description instead of the recorded ones (one segment).
 
@@ -159,9 +159,9 @@ def replay_file(path: str | Path, observer: str | None = None, robot: Robot | No
     ValueError
         When the file has no robot description or no sensor data.
     """
-    from .observers import DEFAULT_OBSERVER, make_observer
-    from .recording import read_recording
-    from .robot import robot_from_dict
+    from softtwin.estimation.observers import DEFAULT_OBSERVER, make_observer
+    from softtwin.model.robot import robot_from_dict
+    from softtwin.recording import read_recording
 
     path = Path(path)
     msgs = list(
@@ -253,7 +253,7 @@ def format_stats(st: dict, robot_length_m: float | None = None) -> str:
     robot_length_m : float, optional [m]
         The robot's length, for the error table's percentages.
     """
-    from .evaluation import format_table
+    from softtwin.evaluation import format_table
 
     lines = [
         f"observer {st['observer']} on {st['robot']}: {st['valid_rows']} of {st['rows']} rows "
@@ -281,7 +281,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     subparsers : argparse._SubParsersAction
         What ``ArgumentParser.add_subparsers`` returned.
     """
-    from .observers import OBSERVERS
+    from softtwin.estimation.observers import OBSERVERS
 
     p = subparsers.add_parser(
         "replay",
@@ -306,7 +306,7 @@ def run(args) -> int:
     args : argparse.Namespace
         Parsed by the parser of :func:`register`.
     """
-    from .robot import load_robot
+    from softtwin.model.robot import load_robot
 
     robot = load_robot(args.robot) if args.robot else None
     try:

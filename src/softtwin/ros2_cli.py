@@ -34,7 +34,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     subparsers : argparse._SubParsersAction
         What ``ArgumentParser.add_subparsers`` returned.
     """
-    from .observers import DEFAULT_OBSERVER, OBSERVERS
+    from softtwin.estimation.observers import DEFAULT_OBSERVER, OBSERVERS
 
     p = subparsers.add_parser(
         "ros2",
@@ -120,8 +120,8 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def _make_source(args):
-    from .robot import default_robot_path, load_robot
-    from .ros2.source import LocalSource, ServerSource
+    from softtwin.model.robot import default_robot_path, load_robot
+    from softtwin.ros2.source import LocalSource, ServerSource
 
     tol = args.tolerance_mm * 1e-3
     if not tol > 0:
@@ -170,8 +170,8 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    from .ros2.convert import sanitize_namespace
-    from .ros2.node import BridgeNode, spin
+    from softtwin.ros2.convert import sanitize_namespace
+    from softtwin.ros2.node import BridgeNode, spin
 
     source = _make_source(args)
     source.start()

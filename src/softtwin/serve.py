@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from .legacy import LegacyLink
+    from softtwin.serial.legacy import LegacyLink
 
 __all__ = ["register", "run", "main", "build_parser"]
 
@@ -43,7 +43,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     subparsers : argparse._SubParsersAction
         What ``ArgumentParser.add_subparsers`` returned.
     """
-    from .observers import DEFAULT_OBSERVER, OBSERVERS
+    from softtwin.estimation.observers import DEFAULT_OBSERVER, OBSERVERS
 
     p = subparsers.add_parser(
         "serve",
@@ -189,7 +189,7 @@ def _setup_logging(level: str) -> None:
 
 
 def _ssl_context(args):
-    from .server.tls import fingerprint, self_signed, server_context
+    from softtwin.server.tls import fingerprint, self_signed, server_context
 
     if args.tls_self_signed:
         cert, key = self_signed()
@@ -209,7 +209,7 @@ def _ssl_context(args):
 
 def _start_foxglove(args, service):
     """The live Foxglove view (:mod:`softtwin.foxglove_live`), fed with every estimate."""
-    from .foxglove_live import FoxgloveLive
+    from softtwin.foxglove_live import FoxgloveLive
 
     live = FoxgloveLive(service.robot, host=args.host)
     try:
@@ -245,11 +245,11 @@ async def serve_async(args, ready=None, config_overrides: dict | None = None) ->
     config_overrides : dict, optional
         Further :class:`softtwin.server.config.ServerConfig` fields (time-outs, limits).
     """
-    from .link import SerialLink
-    from .robot import default_robot_path, load_robot
-    from .server.app import WebApp
-    from .server.config import ServerConfig
-    from .server.core import RobotService
+    from softtwin.model.robot import default_robot_path, load_robot
+    from softtwin.serial.link import SerialLink
+    from softtwin.server.app import WebApp
+    from softtwin.server.config import ServerConfig
+    from softtwin.server.core import RobotService
 
     # hand the GIL over more often than every 5 ms: the serial reader, the safety thread and
     # the event loop wait less behind the control thread's numerics
@@ -259,7 +259,7 @@ async def serve_async(args, ready=None, config_overrides: dict | None = None) ->
     robot = load_robot(args.robot or default_robot_path())
     envelope = load_robot(args.limits) if args.limits else robot
     token = args.token or secrets.token_urlsafe(24)
-    from .move import TARE_S as SIM_TARE_S
+    from softtwin.move import TARE_S as SIM_TARE_S
 
     tare_s = args.tare_s if args.tare_s is not None else (SIM_TARE_S if args.serial is None else 0.0)
     config = ServerConfig(
@@ -275,7 +275,7 @@ async def serve_async(args, ready=None, config_overrides: dict | None = None) ->
     twin = None
     link_kw: dict[str, Any]
     if args.serial is None:
-        from .server.sim import SimTwin, default_sim_baud
+        from softtwin.server.sim import SimTwin, default_sim_baud
 
         baud = args.sim_baud if args.sim_baud is not None else default_sim_baud(robot)
         twin = SimTwin(robot, seed=args.sim_seed, baud=baud or None).start()
@@ -285,7 +285,7 @@ async def serve_async(args, ready=None, config_overrides: dict | None = None) ->
         port_url, link_kw = args.serial, {}
     recorder = None
     if not args.no_record:
-        from .recording import Recorder, recording_path
+        from softtwin.recording import Recorder, recording_path
 
         path = recording_path(args.record)
         recorder = Recorder(
@@ -299,7 +299,7 @@ async def serve_async(args, ready=None, config_overrides: dict | None = None) ->
     )
     link: LegacyLink | SerialLink
     if args.legacy:
-        from .legacy import LegacyLink
+        from softtwin.serial.legacy import LegacyLink
 
         link = LegacyLink(
             port_url,
@@ -334,7 +334,7 @@ async def serve_async(args, ready=None, config_overrides: dict | None = None) ->
     url = f"{app.url}?token={token}"
     print(f"softtwin serve: listening on {url}", flush=True)
     if args.host in ("0.0.0.0", "::"):
-        from .server.tls import local_addresses
+        from softtwin.server.tls import local_addresses
 
         for ip in local_addresses():
             if not ip.startswith("127.") and ip != "::1":

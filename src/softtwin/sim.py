@@ -2,7 +2,7 @@
 
 Prints the device path (``/dev/pts/N``) as the first line of standard output, optionally
 creates a symlink to it (``--link``), and serves the firmware's serial protocol in real time:
-connect pyserial, ``screen``, ``softtwin.link.SerialLink`` or the server to it as to the robot.
+connect pyserial, ``screen``, ``softtwin.serial.link.SerialLink`` or the server to it as to the robot.
 
 Signals: SIGINT / SIGTERM close every valve and exit 0 (the symlink is removed); SIGUSR1
 resets the board (``BOOT`` again, its state lost); SIGUSR2 unplugs the cable for
@@ -16,7 +16,7 @@ import signal
 import sys
 import threading
 
-from .robot import default_robot_path, load_robot
+from softtwin.model.robot import default_robot_path, load_robot
 
 __all__ = ["register", "run_sim", "main"]
 
@@ -33,7 +33,7 @@ def run_sim(args, stop: threading.Event | None = None, ready=None) -> int:
     ready : callable (PtyTwin) -> None, optional
         Called once the pty is up.
     """
-    from .twin.pty import PtyTwin
+    from softtwin.twin.pty import PtyTwin
 
     robot = load_robot(args.robot)
     stop = stop if stop is not None else threading.Event()

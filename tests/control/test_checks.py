@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from softtwin import kinematics as kin
 from softtwin.control.checks import SensorChecks
-from softtwin.robot import default_robot_path, load_robot
+from softtwin.model import kinematics as kin
+from softtwin.model.robot import default_robot_path, load_robot
 
 
 class _Model:

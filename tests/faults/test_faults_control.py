@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from faults_helpers import NEAR, WsClient, ensure_idle, fault_server, figure, reachable_tip_mm, start_actuating_move  # noqa: F401
 
-from softtwin import kinematics as kin
+from softtwin.model import kinematics as kin
 from softtwin.model.actuator import Valve
 from softtwin.move import SimSession
 
@@ -18,7 +18,7 @@ MM = 1e-3
 
 @pytest.fixture(scope="module")
 def robot():
-    from softtwin.robot import default_robot_path, load_robot
+    from softtwin.model.robot import default_robot_path, load_robot
 
     return load_robot(default_robot_path())
 

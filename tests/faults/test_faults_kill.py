@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 from faults_helpers import FAR_TARGETS, WsClient, figure, reachable_tip_mm, wait_for
 
-from softtwin import protocol as p
-from softtwin.robot import load_robot
+from softtwin.model.robot import load_robot
+from softtwin.serial import protocol as p
 
 REPO = Path(__file__).resolve().parents[2]
 ROBOT = REPO / "robots" / "peter.toml"

@@ -56,11 +56,11 @@ import numpy as np
 import pytest
 from faults_helpers import figure
 
-from softtwin import kinematics as kin
-from softtwin import protocol as p
+from softtwin.model import kinematics as kin
 from softtwin.model.actuator import ActuatorParams, Valve, replay
+from softtwin.model.robot import RobotError, default_robot_path, load_robot, robot_from_dict
 from softtwin.move import SimSession
-from softtwin.robot import RobotError, default_robot_path, load_robot, robot_from_dict
+from softtwin.serial import protocol as p
 from softtwin.twin.firmware import FILL_UNITS_PER_INFLATE_MS, FILL_UNITS_PER_VENT_MS
 
 MM = 1e-3

@@ -17,8 +17,8 @@ from faults_helpers import (  # noqa: F401
     wait_for,
 )
 
-from softtwin import protocol as p
 from softtwin.model.actuator import Valve
+from softtwin.serial import protocol as p
 
 
 def test_f04_serial_unplugged_mid_pulse(fault_server, fault_clients):
@@ -108,8 +108,8 @@ def test_f07_board_reset_mid_session(fault_server, fault_clients):
 
 
 def test_f07b_reset_on_open_gets_a_fresh_handshake(peter_robot=None):
-    from softtwin.link import READY, SerialLink
-    from softtwin.robot import default_robot_path, load_robot
+    from softtwin.model.robot import default_robot_path, load_robot
+    from softtwin.serial.link import READY, SerialLink
     from softtwin.twin.pty import PtyTwin
 
     robot = load_robot(default_robot_path())
@@ -161,7 +161,7 @@ def _valid_firmware_lines(rng: random.Random, n: int) -> list[bytes]:
 def test_f05_garbage_from_the_firmware_through_the_links_decoding(peter=None):
     """>= 100 000 generated cases through LineAssembler + parse_line + decode_firmware, in the
     link's own read path (SerialLink._frames), with valid frames between them."""
-    from softtwin.link import SerialLink
+    from softtwin.serial.link import SerialLink
 
     rng = random.Random(5)
     link = SerialLink("loop://")
@@ -244,7 +244,7 @@ def test_f06_flipped_bits_duplicates_and_reordering_reach_the_valves_once(peter=
     valve), a duplicate answered again and not executed again, an older sequence number after a
     newer one refused STALE; checked on the twin's valve log."""
     import serial
-    from softtwin.robot import default_robot_path, load_robot
+    from softtwin.model.robot import default_robot_path, load_robot
     from softtwin.twin.pty import PtyTwin
 
     robot = load_robot(default_robot_path())

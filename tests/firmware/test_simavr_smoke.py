@@ -4,7 +4,7 @@ Builds ``firmware/build-avr/softtwin.elf`` and the simavr harness (``make -C fir
 sim``), boots the firmware with USART0 bridged to a pseudo-terminal, and talks to it over
 pyserial: handshake, sensor-fault reporting with no sensors attached, the watchdog measured on
 the firmware's own clock (STA t_ms) and on the simulator's clock (valve pin trace), and the
-emergency-stop input. CRCs are computed here: this test does not depend on softtwin.protocol.
+emergency-stop input. CRCs are computed here: this test does not depend on softtwin.serial.protocol.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """A minimal, scriptable fake firmware behind a pseudo-terminal, for the link tests.
 
 Not the digital twin: it answers HELLO with VER, ACKs/NAKs commands through
-``softtwin.protocol.CommandGate``, streams TOF/IMU/STA frames, and can be told to misbehave
+``softtwin.serial.protocol.CommandGate``, streams TOF/IMU/STA frames, and can be told to misbehave
 (stay silent, inject garbage, skip sequence numbers, reboot in the middle of a command,
 disappear). It also serves the legacy-firmware tests (:class:`FakeLegacyBoard`).
 """
@@ -17,7 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from softtwin import protocol as p
+from softtwin.serial import protocol as p
 
 
 @dataclass

@@ -8,10 +8,10 @@ import time
 import pytest
 from fake_firmware import FakeLegacyBoard, Pty
 
-from softtwin import link as L
-from softtwin import protocol as p
-from softtwin.legacy import LegacyLink
-from softtwin.protocol import VENT_RATIO
+from softtwin.serial import link as L
+from softtwin.serial import protocol as p
+from softtwin.serial.legacy import LegacyLink
+from softtwin.serial.protocol import VENT_RATIO
 
 FAST = dict(boot_s=0.15, poll_hz=25, silence_timeout_s=0.4, reconnect_delay_s=0.05)
 

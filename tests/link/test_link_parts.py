@@ -1,4 +1,4 @@
-"""Building blocks of softtwin.link: clock unwrapping, bounded queue, callbacks, arguments."""
+"""Building blocks of softtwin.serial.link: clock unwrapping, bounded queue, callbacks, arguments."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import time
 import pytest
 from fake_firmware import FakeFirmware, Pty
 
-from softtwin import link as L
-from softtwin import protocol as p
+from softtwin.serial import link as L
+from softtwin.serial import protocol as p
 
 FAST = dict(
     boot_timeout_s=0.2, handshake_timeout_s=0.2, command_timeout_s=0.3, silence_timeout_s=0.4, reconnect_delay_s=0.05

@@ -9,8 +9,8 @@ import time
 import pytest
 from fake_firmware import FakeFirmware, Pty, point_symlink
 
-from softtwin import link as L
-from softtwin import protocol as p
+from softtwin.serial import link as L
+from softtwin.serial import protocol as p
 
 FAST = dict(
     boot_timeout_s=0.3,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from softtwin.kinematics import rot_x, rot_y, rot_z
+from softtwin.model.kinematics import rot_x, rot_y, rot_z
 from softtwin.model.rotations import matrix_from_quaternion, quaternion_from_matrix
 
 

@@ -13,7 +13,7 @@ def load_vectors() -> dict:
 
 
 def crc16_bitwise(data: bytes) -> int:
-    """CRC-16/CCITT-FALSE bit by bit, independent of softtwin.protocol."""
+    """CRC-16/CCITT-FALSE bit by bit, independent of softtwin.serial.protocol."""
     crc = 0xFFFF
     for byte in data:
         crc ^= byte << 8

@@ -1,4 +1,4 @@
-"""Unit tests of softtwin.protocol beyond the shared vectors: API, units, errors, buffers."""
+"""Unit tests of softtwin.serial.protocol beyond the shared vectors: API, units, errors, buffers."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pickle
 
 import pytest
 
-from softtwin import protocol as p
+from softtwin.serial import protocol as p
 
 
 def test_crc_check_value_is_29b1():

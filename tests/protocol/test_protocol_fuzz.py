@@ -12,7 +12,7 @@ import random
 
 from protocol_helpers import crc16_bitwise
 
-from softtwin import protocol as p
+from softtwin.serial import protocol as p
 
 SEED = 20_240_611
 N_CASES = 100_000

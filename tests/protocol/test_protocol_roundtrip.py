@@ -5,7 +5,7 @@ from __future__ import annotations
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from softtwin import protocol as p
+from softtwin.serial import protocol as p
 
 seqs = st.integers(0, 65535)
 u32 = st.integers(0, (1 << 32) - 1)

@@ -1,4 +1,4 @@
-"""Every shared vector of protocol/serial/vectors.json, run against softtwin.protocol."""
+"""Every shared vector of protocol/serial/vectors.json, run against softtwin.serial.protocol."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from collections import defaultdict
 import pytest
 from protocol_helpers import VECTORS_PATH, crc16_bitwise, load_vectors
 
-from softtwin import protocol as p
+from softtwin.serial import protocol as p
 
 V = load_vectors()
 

@@ -11,9 +11,9 @@ import math
 import numpy as np
 import pytest
 
-from softtwin import kinematics as kin
+from softtwin.model import kinematics as kin
+from softtwin.model.robot import default_robot_path, load_robot
 from softtwin.model.rotations import matrix_from_quaternion
-from softtwin.robot import default_robot_path, load_robot
 from softtwin.ros2 import convert as cv
 from softtwin.ros2.source import parse_server_url
 from softtwin.viz.scene import scene_geometry

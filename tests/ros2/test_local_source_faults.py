@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from softtwin.kinematics import Geometry, fk_lengths
-from softtwin.robot import default_robot_path, load_robot
+from softtwin.model.kinematics import Geometry, fk_lengths
+from softtwin.model.robot import default_robot_path, load_robot
 from softtwin.ros2.source import LocalSource
 
 FAR = [55, 50, 52, 50, 56, 51]  # actuator lengths [mm] of a target a few seconds away

@@ -11,7 +11,6 @@ import math
 
 import pytest
 
-from softtwin import protocol as p
 from softtwin.serial import (
     CLOSED,
     CONNECTING,
@@ -32,6 +31,7 @@ from softtwin.serial import (
     StatusSample,
     TofSample,
 )
+from softtwin.serial import protocol as p
 
 
 # ----------------------------------------------------------------------------- firmware frames

@@ -172,7 +172,7 @@ def reachable_tip_mm(robot, lengths_mm) -> list:
     """The tip position [mm] of given actuator lengths (a target surely reachable)."""
     import numpy as np
 
-    from softtwin.kinematics import Geometry, fk_lengths
+    from softtwin.model.kinematics import Geometry, fk_lengths
 
     geo = Geometry.of(robot)
     return (fk_lengths(geo, np.asarray(lengths_mm, float) * 1e-3).p_tip * 1e3).tolist()

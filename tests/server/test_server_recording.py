@@ -111,7 +111,7 @@ def test_a_full_recorder_drops_and_counts_instead_of_blocking(tmp_path):
 
 
 def test_quaternions_of_rotation_matrices():
-    from softtwin.kinematics import rot_x, rot_z
+    from softtwin.model.kinematics import rot_x, rot_z
 
     assert quaternion_from_matrix(np.eye(3)) == pytest.approx({"x": 0, "y": 0, "z": 0, "w": 1})
     q = quaternion_from_matrix(rot_z(math.pi / 2))
@@ -121,7 +121,7 @@ def test_quaternions_of_rotation_matrices():
 
 
 def test_the_scene_draws_every_platform_and_actuator(peter):
-    from softtwin.kinematics import Geometry, fk_lengths
+    from softtwin.model.kinematics import Geometry, fk_lengths
 
     geo = Geometry.of(peter)
     pose = fk_lengths(geo, np.full(6, 0.05))
@@ -131,7 +131,7 @@ def test_the_scene_draws_every_platform_and_actuator(peter):
 
 
 def test_replay_of_a_recording_without_observer_input_uses_the_sensor_frames(tmp_path, peter, capsys):
-    from softtwin.kinematics import Geometry, fk_lengths, sensor_readings
+    from softtwin.model.kinematics import Geometry, fk_lengths, sensor_readings
     from softtwin.replay import main
 
     geo = Geometry.of(peter)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import threading
 
-from softtwin.link import CommandResult
+from softtwin.serial.link import CommandResult
 from softtwin.server.safety import GuardedDevice
 
 

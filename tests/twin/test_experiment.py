@@ -10,7 +10,7 @@ import pytest
 
 from softtwin import experiment as ex
 from softtwin.evaluation import TABLE_KEYS, TABLE_ROWS
-from softtwin.robot import load_robot
+from softtwin.model.robot import load_robot
 
 PETER = str(Path(__file__).resolve().parents[2] / "robots" / "peter.toml")
 

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from softtwin import protocol as p
 from softtwin.model.actuator import Valve
-from softtwin.robot import load_robot
+from softtwin.model.robot import load_robot
+from softtwin.serial import protocol as p
 from softtwin.twin.clock import VirtualClock
 from softtwin.twin.firmware import TOF_STALE_MS, TX_ANSWER_RESERVE, FirmwareEmulator
 from softtwin.twin.robot import SimulatedRobot

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 
 import serial
-from softtwin import protocol as p
-from softtwin.link import LOST, READY, SerialLink
+from softtwin.serial import protocol as p
+from softtwin.serial.link import LOST, READY, SerialLink
 from softtwin.twin.pty import PtyTwin
 
 REPO = Path(__file__).resolve().parents[2]

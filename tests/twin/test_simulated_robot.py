@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from softtwin import kinematics as kin
-from softtwin import protocol as p
-from softtwin.link import ImuSample, LinkError, StatusSample, TofSample
+from softtwin.model import kinematics as kin
 from softtwin.model.actuator import Valve
-from softtwin.robot import robot_from_dict
+from softtwin.model.robot import robot_from_dict
+from softtwin.serial import protocol as p
+from softtwin.serial.link import ImuSample, LinkError, StatusSample, TofSample
 from softtwin.twin.clock import Clock, RealClock, VirtualClock
 from softtwin.twin.device import VirtualDevice
 from softtwin.twin.robot import ImuReading, SimulatedRobot, TofReading

@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from softtwin import kinematics as kin
+from softtwin.model import kinematics as kin
+from softtwin.model.robot import default_robot_path, load_robot
 from softtwin.model.rotations import matrix_from_quaternion
-from softtwin.robot import default_robot_path, load_robot
 from softtwin.viz import foxglove as fx
 from softtwin.viz import scene
 

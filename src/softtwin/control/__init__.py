@@ -6,7 +6,7 @@ saturating, creeping, dead-timed pneumatic actuator needs many small corrections
 actuator model does most of the work and the feedback removes what the model gets wrong.
 One *cycle* (docs/control.md has the equations and the figures):
 
-1. **Inverse kinematics** (constant curvature, :func:`softtwin.kinematics.inverse_kinematics`;
+1. **Inverse kinematics** (constant curvature, :func:`softtwin.model.kinematics.inverse_kinematics`;
    :meth:`Planner.solve`) from the loop's current length estimate l_hat, so the solution is the
    nearest one, inside the length limits (less ``limit_margin_m``) and above each actuator's
    *vent floor* (the first-cycle set keeps a stretched actuator from venting back to rest). With
@@ -70,14 +70,14 @@ Units: SI inside (m, s); device commands take seconds; modules are 1-based and a
 0-based on the device, as on the wire.
 """
 
-from .actuators import ActuatorModel, FillBudget
-from .base import Device, LoopBase
-from .checks import SensorChecks
-from .config import FILL_MAX_S, KEYWORDS, PULSE_MAX_S, Goal, LoopConfig, Noise, Reach, Safety, Timing
-from .loops import ClosedLoop, PIDLoop
-from .mismatch import GainFilter, MismatchFilter, observation_covariance
-from .outcome import MODES, Mode, MoveStatus, Phase, StartResult
-from .planner import Limits, Planner, boxed, solve_target
+from softtwin.control.actuators import ActuatorModel, FillBudget
+from softtwin.control.base import Device, LoopBase
+from softtwin.control.checks import SensorChecks
+from softtwin.control.config import FILL_MAX_S, KEYWORDS, PULSE_MAX_S, Goal, LoopConfig, Noise, Reach, Safety, Timing
+from softtwin.control.loops import ClosedLoop, PIDLoop
+from softtwin.control.mismatch import GainFilter, MismatchFilter, observation_covariance
+from softtwin.control.outcome import MODES, Mode, MoveStatus, Phase, StartResult
+from softtwin.control.planner import Limits, Planner, boxed, solve_target
 
 __all__ = [
     "MODES",

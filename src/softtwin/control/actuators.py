@@ -9,9 +9,11 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..model.actuator import ActuatorParams, Plant, PlantState, Valve, pulse_for_elongation
-from ..protocol import VENT_RATIO  # the firmware's fill counter drops by 1/VENT_RATIO ms per ms of venting
-from .config import FILL_MAX_S
+from softtwin.control.config import FILL_MAX_S
+from softtwin.model.actuator import ActuatorParams, Plant, PlantState, Valve, pulse_for_elongation
+from softtwin.serial.protocol import (
+    VENT_RATIO,  # the firmware's fill counter drops by 1/VENT_RATIO ms per ms of venting
+)
 
 __all__ = ["ActuatorModel", "FillBudget"]
 

@@ -14,21 +14,21 @@ from typing import Protocol
 
 import numpy as np
 
-from .. import kinematics as kin
-from ..model.actuator import ActuatorParams, Valve
-from ..robot import Robot
-from .actuators import ActuatorModel, FillBudget
-from .checks import SensorChecks
-from .config import LoopConfig
-from .mismatch import MismatchFilter, observation_covariance
-from .outcome import Mode, MoveStatus, Phase, StartResult
-from .planner import Limits, solve_target
+from softtwin.control.actuators import ActuatorModel, FillBudget
+from softtwin.control.checks import SensorChecks
+from softtwin.control.config import LoopConfig
+from softtwin.control.mismatch import MismatchFilter, observation_covariance
+from softtwin.control.outcome import Mode, MoveStatus, Phase, StartResult
+from softtwin.control.planner import Limits, solve_target
+from softtwin.model import kinematics as kin
+from softtwin.model.actuator import ActuatorParams, Valve
+from softtwin.model.robot import Robot
 
 __all__ = ["Device", "Window", "LoopBase"]
 
 
 class Device(Protocol):
-    """What the loop needs of a device: :class:`softtwin.link.SerialLink`, the twin's
+    """What the loop needs of a device: :class:`softtwin.serial.link.SerialLink`, the twin's
     ``VirtualDevice``, or a test double. Results have ``ok`` (bool) and ``reason`` (str)."""
 
     def inflate(self, module: int, actuator: int, duration_s: float):
@@ -213,7 +213,7 @@ class LoopBase:
         platform : int or None
         now_s : float [s]
             Current time on the device's clock.
-        estimate : softtwin.observers.Estimate
+        estimate : softtwin.estimation.observers.Estimate
             The current observation.
 
         Returns
@@ -274,7 +274,7 @@ class LoopBase:
         Parameters
         ----------
         now_s : float [s]
-        estimate : softtwin.observers.Estimate
+        estimate : softtwin.estimation.observers.Estimate
 
         Returns
         -------

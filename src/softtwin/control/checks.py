@@ -8,8 +8,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .. import kinematics as kin
-from .actuators import ActuatorModel
+from softtwin.control.actuators import ActuatorModel
+from softtwin.model import kinematics as kin
 
 __all__ = ["Fault", "SensorChecks"]
 
@@ -84,7 +84,7 @@ class SensorChecks:
 
         Parameters
         ----------
-        estimate : softtwin.observers.Estimate or None
+        estimate : softtwin.estimation.observers.Estimate or None
             The observation (``valid``, ``pose.lengths`` (N,) [m], ``pose.p_tip`` [m]).
         """
         if estimate is None or not getattr(estimate, "valid", False):
@@ -124,7 +124,7 @@ class SensorChecks:
 
         Parameters
         ----------
-        estimate : softtwin.observers.Estimate
+        estimate : softtwin.estimation.observers.Estimate
             The observation; its ``roll``, ``pitch`` (M,) [rad] are the IMUs' readings.
         moving : bool
             A move is running (its pulses are watched); False: the reference follows the readings.

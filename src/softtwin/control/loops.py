@@ -8,15 +8,15 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .. import kinematics as kin
-from ..model.actuator import ActuatorParams, Valve
-from ..protocol import VENT_RATIO
-from ..robot import Robot
-from .base import Device, LoopBase
-from .config import LoopConfig
-from .mismatch import GainFilter
-from .outcome import Mode, Phase
-from .planner import Planner, solve_target
+from softtwin.control.base import Device, LoopBase
+from softtwin.control.config import LoopConfig
+from softtwin.control.mismatch import GainFilter
+from softtwin.control.outcome import Mode, Phase
+from softtwin.control.planner import Planner, solve_target
+from softtwin.model import kinematics as kin
+from softtwin.model.actuator import ActuatorParams, Valve
+from softtwin.model.robot import Robot
+from softtwin.serial.protocol import VENT_RATIO
 
 __all__ = ["ClosedLoop", "PIDLoop"]
 

@@ -16,8 +16,8 @@ import math
 
 import numpy as np
 
-from .. import kinematics as kin
-from ..model.actuator import Valve
+from softtwin.model import kinematics as kin
+from softtwin.model.actuator import Valve
 
 __all__ = ["observation_covariance", "MismatchFilter", "GainFilter"]
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import Enum, StrEnum
 
-from .. import kinematics as kin
+from softtwin.model import kinematics as kin
 
 __all__ = ["Mode", "Phase", "MODES", "StartResult", "MoveStatus"]
 

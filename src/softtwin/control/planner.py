@@ -14,11 +14,11 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from .. import kinematics as kin
-from ..model.actuator import Valve
-from .actuators import ActuatorModel
-from .config import Noise, Reach, Safety, Timing
-from .mismatch import GainFilter, MismatchFilter
+from softtwin.control.actuators import ActuatorModel
+from softtwin.control.config import Noise, Reach, Safety, Timing
+from softtwin.control.mismatch import GainFilter, MismatchFilter
+from softtwin.model import kinematics as kin
+from softtwin.model.actuator import Valve
 
 __all__ = ["boxed", "solve_target", "Limits", "Planner"]
 

@@ -25,9 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import kinematics as kin
-from ..model.rotations import quaternion_from_matrix
-from ..robot import Robot
+from softtwin.model import kinematics as kin
+from softtwin.model.robot import Robot
+from softtwin.model.rotations import quaternion_from_matrix
 
 __all__ = [
     "FrameNames",
@@ -194,7 +194,7 @@ def frame_transforms(pose: kin.Pose, names: FrameNames) -> list[tuple[str, np.nd
 
     Parameters
     ----------
-    pose : softtwin.kinematics.Pose
+    pose : softtwin.model.kinematics.Pose
         unbatched: p_upper (M, 3) [m], ...
     names : FrameNames
         the robot namespace's frame ids.
@@ -269,7 +269,7 @@ def parse_target_frame(frame_id: str, names: FrameNames, n_modules: int) -> int 
 
 
 def pose_from_state(robot: Robot, positions_m, normals, lengths_m, tip_m) -> kin.Pose:
-    """Rebuild a :class:`~softtwin.kinematics.Pose` from what a ``state`` message carries.
+    """Rebuild a :class:`~softtwin.model.kinematics.Pose` from what a ``state`` message carries.
 
     The WebSocket state gives each upper platform's position and normal; platforms do not twist
     (docs/design.md), so U_i's orientation is the bend without twist that takes e_z to its normal,

@@ -45,11 +45,11 @@ from std_srvs.srv import Trigger
 from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import Marker, MarkerArray
 
-from .. import kinematics as kin
-from ..model.rotations import matrix_from_quaternion, quaternion_from_matrix
-from ..viz import scene
-from . import convert as cv
-from .source import Snapshot, Source
+from softtwin.model import kinematics as kin
+from softtwin.model.rotations import matrix_from_quaternion, quaternion_from_matrix
+from softtwin.ros2 import convert as cv
+from softtwin.ros2.source import Snapshot, Source
+from softtwin.viz import scene
 
 __all__ = ["BridgeNode", "TF_QOS", "TF_STATIC_QOS"]
 

@@ -3,8 +3,8 @@
 :class:`LocalSource`
     The robot on a serial port (``--serial PORT``), or the digital twin behind a pseudo-terminal
     in this process (``--sim``: :class:`softtwin.twin.pty.PtyTwin`, the firmware emulator behind
-    a real pty, reached through the same :class:`~softtwin.link.SerialLink` as a robot). The source owns the
-    :class:`~softtwin.link.SerialLink`, the observer and the closed loop
+    a real pty, reached through the same :class:`~softtwin.serial.link.SerialLink` as a robot). The source owns the
+    :class:`~softtwin.serial.link.SerialLink`, the observer and the closed loop
     (:class:`softtwin.control.ClosedLoop`, behind the server's
     :class:`~softtwin.server.safety.GuardedDevice` arm switch: no valve opens unless a move runs).
 :class:`ServerSource`
@@ -34,18 +34,18 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .. import kinematics as kin
-from ..estimation.health import SETTLE_AFTER_VENT_S, SensorHealth
-from ..robot import Robot, firmware_mismatch, robot_from_dict
-from ..server.safety import LoopWatchdog
+from softtwin.estimation.health import SETTLE_AFTER_VENT_S, SensorHealth
+from softtwin.model import kinematics as kin
+from softtwin.model.robot import Robot, firmware_mismatch, robot_from_dict
+from softtwin.server.safety import LoopWatchdog
 
 if TYPE_CHECKING:
-    from ..control import ClosedLoop
-    from ..link import SerialLink
-    from ..observers import Estimate
-    from ..server.safety import GuardedDevice
-    from ..server.sim import SimTwin
-    from ..twin.pty import PtyTwin
+    from softtwin.control import ClosedLoop
+    from softtwin.estimation.observers import Estimate
+    from softtwin.serial.link import SerialLink
+    from softtwin.server.safety import GuardedDevice
+    from softtwin.server.sim import SimTwin
+    from softtwin.twin.pty import PtyTwin
 
 __all__ = ["SensorEvent", "Snapshot", "Source", "LocalSource", "ServerSource", "parse_server_url"]
 
@@ -89,7 +89,7 @@ class Snapshot:
     ----------
     t_mono : float [s]
         When it was made (``time.monotonic()``).
-    pose : softtwin.kinematics.Pose or None
+    pose : softtwin.model.kinematics.Pose or None
         Unbatched; None until the observer has seen every sensor.
     valid : bool
         Every sensor reports, fresh, and the link is ready.
@@ -187,7 +187,7 @@ class LocalSource(Source):
     baud : int
         Serial speed of a real robot [bit/s].
     observer : str
-        Observer name (``softtwin.observers.OBSERVERS``).
+        Observer name (``softtwin.estimation.observers.OBSERVERS``).
     tare_s : float [s]
         IMU tare window of the observer (0: off).
     tolerance_m : float [m]
@@ -212,7 +212,7 @@ class LocalSource(Source):
         sim_seed: int = 0,
         period_s: float = 0.01,
     ) -> None:
-        from ..observers import DEFAULT_OBSERVER, make_observer
+        from softtwin.estimation.observers import DEFAULT_OBSERVER, make_observer
 
         self.robot = robot
         self.port = port
@@ -260,20 +260,20 @@ class LocalSource(Source):
         timeout_s : float [s]
             longest wait for the handshake (the link keeps trying after it).
         """
-        from ..link import SerialLink
-        from ..server.safety import GuardedDevice
+        from softtwin.serial.link import SerialLink
+        from softtwin.server.safety import GuardedDevice
 
         kw: dict[str, Any] = {}
         port = self.port
         if port is None:
             baud = 115200 if self.robot.n_actuators <= 9 else 1_000_000
             try:  # the twin behind a pty (softtwin.twin.pty), else the server's copy of it
-                from ..twin.pty import PtyTwin
+                from softtwin.twin.pty import PtyTwin
 
                 self.twin = PtyTwin(self.robot, self.sim_seed, firmware_args={"baud": baud}).start()
                 port = self.twin.path
             except ImportError:
-                from ..server.sim import SimTwin
+                from softtwin.server.sim import SimTwin
 
                 self.twin = SimTwin(self.robot, seed=self.sim_seed, baud=baud).start()
                 port = self.twin.port
@@ -387,7 +387,7 @@ class LocalSource(Source):
 
     def _controller(self):
         if self.controller is None:
-            from ..control import ClosedLoop
+            from softtwin.control import ClosedLoop
 
             info = self.link.info if self.link is not None else None
             kw = {}
@@ -527,8 +527,8 @@ class LocalSource(Source):
         )
 
     def _drain(self, now: float) -> None:
-        from ..link import ImuSample, StatusSample, TofSample
-        from ..protocol import Fault
+        from softtwin.serial.link import ImuSample, StatusSample, TofSample
+        from softtwin.serial.protocol import Fault
 
         M = self.robot.n_modules
         tof: np.ndarray | None = None
@@ -857,7 +857,7 @@ class ServerSource(Source):
         plats = msg.get("platforms") or []
         try:
             if msg.get("tip_mm") is not None and len(plats) == M:
-                from .convert import pose_from_state
+                from softtwin.ros2.convert import pose_from_state
 
                 P = np.array([p["position_mm"] for p in plats], float) * 1e-3
                 Nn = np.array([p["normal"] for p in plats], float)

@@ -8,13 +8,13 @@
 - :mod:`softtwin.serial.driver`: what the drivers share (the SI command methods, the
   bounded telemetry queue).
 
-Drivers: :class:`softtwin.link.SerialLink` (pyserial, real time) and
+Drivers: :class:`softtwin.serial.link.SerialLink` (pyserial, real time) and
 :class:`softtwin.twin.device.VirtualDevice` (the twin's firmware, virtual time). Framing and
-frames stay in :mod:`softtwin.protocol`.
+frames stay in :mod:`softtwin.serial.protocol`.
 """
 
-from .driver import DeviceCommands, LinkError, TelemetryQueue
-from .events import (
+from softtwin.serial.driver import DeviceCommands, LinkError, TelemetryQueue
+from softtwin.serial.events import (
     CLOSED,
     CONNECTING,
     LINK_STATES,
@@ -42,7 +42,7 @@ from .events import (
     StatusSample,
     TofSample,
 )
-from .host import COMMAND_VERBS, HostSession, PendingCommand, TimeUnwrapper
+from softtwin.serial.host import COMMAND_VERBS, HostSession, PendingCommand, TimeUnwrapper
 
 __all__ = [
     "HostSession",

@@ -2,7 +2,7 @@
 
 - :class:`DeviceCommands`: the robot's commands in SI (``inflate``, ``vent``, ``close_all``,
   ``estop``, ``reset_faults``, ``set_rate``), so that the controller and the server drive a
-  :class:`softtwin.link.SerialLink` and the twin's ``VirtualDevice`` alike. The checks (types,
+  :class:`softtwin.serial.link.SerialLink` and the twin's ``VirtualDevice`` alike. The checks (types,
   the handshake's limits, the rate range) are the session's (:meth:`HostSession.command`).
 - :class:`TelemetryQueue`: the bounded queue of samples (oldest dropped first, drops counted).
 - :class:`LinkError`: the link cannot be used.
@@ -13,7 +13,7 @@ from __future__ import annotations
 import collections
 import threading
 
-from .events import CommandResult
+from softtwin.serial.events import CommandResult
 
 __all__ = ["LinkError", "TelemetryQueue", "DeviceCommands", "session_attribute"]
 

@@ -1,8 +1,8 @@
 """What the host side of a serial session reports: states, results, robot info, samples.
 
 Everything here is plain data, defined once and used by :class:`~softtwin.serial.host.HostSession`,
-its drivers (:class:`softtwin.link.SerialLink`, the twin's ``VirtualDevice``), the legacy
-adapter, the server and the ROS 2 bridge (they import these names from :mod:`softtwin.link`,
+its drivers (:class:`softtwin.serial.link.SerialLink`, the twin's ``VirtualDevice``), the legacy
+adapter, the server and the ROS 2 bridge (they import these names from :mod:`softtwin.serial.link`,
 which re-exports them).
 
 Events returned by the session (``receive_bytes``, ``tick``, ``connect``, ``lose``, ``close``):
@@ -20,10 +20,10 @@ from dataclasses import dataclass, replace
 from dataclasses import fields as dc_fields
 from typing import TYPE_CHECKING, ClassVar
 
-from .. import protocol as p
+from softtwin.serial import protocol as p
 
 if TYPE_CHECKING:
-    from .host import PendingCommand
+    from softtwin.serial.host import PendingCommand
 
 __all__ = [
     "CONNECTING",
@@ -108,7 +108,7 @@ class LinkInfo:
     ----------
     port : str
     proto : int
-        Protocol version of the firmware (== :data:`softtwin.protocol.PROTOCOL_VERSION`).
+        Protocol version of the firmware (== :data:`softtwin.serial.protocol.PROTOCOL_VERSION`).
     fw_version : str
     modules : int
     actuators : tuple of int
@@ -118,7 +118,7 @@ class LinkInfo:
     watchdog_s : float [s]
     reset_cause : str or None
         From the ``BOOT`` frame, when one was seen.
-    limits : softtwin.protocol.RobotLimits
+    limits : softtwin.serial.protocol.RobotLimits
         The same limits in wire units.
     """
 
@@ -196,7 +196,7 @@ class TofSample:
     distance_m : float or None [m]
         None when the sensor status is not OK.
     status : int
-        :class:`softtwin.protocol.TofStatus`.
+        :class:`softtwin.serial.protocol.TofStatus`.
     t_s : float [s]
         Sample time on the firmware clock (unwrapped; for legacy: host time).
     host_t_s : float [s]
@@ -228,7 +228,7 @@ class ImuSample:
     calib : int
         0..3 (BNO055 system calibration); -1 when unknown (legacy).
     status : int
-        :class:`softtwin.protocol.ImuStatus`.
+        :class:`softtwin.serial.protocol.ImuStatus`.
     t_s : float [s]
         Sample time on the firmware clock (unwrapped; for legacy: host time).
     host_t_s : float [s]
@@ -255,7 +255,7 @@ class StatusSample:
 
     Attributes
     ----------
-    faults : softtwin.protocol.Fault
+    faults : softtwin.serial.protocol.Fault
     valves : str
         One of ``-IV`` per actuator, all modules in order.
     fills_s : tuple of float [s]
@@ -285,7 +285,7 @@ class BootSeen:
     Attributes
     ----------
     reset_cause : str
-        One of :data:`softtwin.protocol.RESET_CAUSES`.
+        One of :data:`softtwin.serial.protocol.RESET_CAUSES`.
     fw_version : str
     host_t_s : float [s]
         Host time of arrival.

@@ -14,19 +14,19 @@ Its driver feeds it what the line delivered and the time, and writes what it ret
 The rules, once: after :meth:`~HostSession.connect` nothing is sent until ``BOOT`` arrives or
 ``boot_timeout_s`` passes (opening an Arduino's port resets it); then ``HELLO``, up to
 ``handshake_attempts`` times ``handshake_timeout_s``; ``VER`` must answer that ``HELLO``,
-speak :data:`softtwin.protocol.PROTOCOL_VERSION` and announce a watchdog of at least two
+speak :data:`softtwin.serial.protocol.PROTOCOL_VERSION` and announce a watchdog of at least two
 heartbeat periods, else the session is lost for good (``fatal``); ready, it queues ``HB``
 every ``heartbeat_period_s`` and declares the link lost after ``silence_timeout_s`` (at least 3
 telemetry periods) without a valid frame. A ``BOOT`` while ready fails every pending command
 with ``"link lost"`` and handshakes again; a command sent before a loss is **never** sent
 again. Sequence numbers of host frames increase by one per frame, wrapping at 65536.
 
-The drivers: :class:`softtwin.link.SerialLink` (pyserial, threads, ``time.monotonic``) and
+The drivers: :class:`softtwin.serial.link.SerialLink` (pyserial, threads, ``time.monotonic``) and
 :class:`softtwin.twin.device.VirtualDevice` (the twin's firmware on a virtual clock).
 
 Examples
 --------
->>> from softtwin import protocol as p
+>>> from softtwin.serial import protocol as p
 >>> s = HostSession("demo")
 >>> s.connect(0.0)                     # nothing is sent while the board may be booting
 []
@@ -46,8 +46,8 @@ from __future__ import annotations
 
 import math
 
-from .. import protocol as p
-from .events import (
+from softtwin.serial import protocol as p
+from softtwin.serial.events import (
     CLOSED,
     CONNECTING,
     LOST,
@@ -203,7 +203,7 @@ class HostSession:
         True after an incompatible firmware: :meth:`connect` does nothing any more.
     rate_hz : int [Hz]
         The firmware's telemetry rate as far as the host knows (RATE acknowledged, BOOT).
-    assembler : softtwin.protocol.LineAssembler
+    assembler : softtwin.serial.protocol.LineAssembler
         Cuts the received bytes into lines (at most ``MAX_LINE`` bytes are buffered).
     """
 

@@ -11,8 +11,8 @@
 ``softtwin serve`` (:mod:`softtwin.serve`) puts them together; docs/server.md describes them.
 """
 
-from .config import ServerConfig
-from .core import RobotService
-from .validate import MessageError, validate_client_message
+from softtwin.server.config import ServerConfig
+from softtwin.server.core import RobotService
+from softtwin.server.validate import MessageError, validate_client_message
 
 __all__ = ["RobotService", "ServerConfig", "MessageError", "validate_client_message"]

@@ -13,7 +13,7 @@ from enum import StrEnum
 import numpy as np
 import orjson
 
-from ..protocol import Fault
+from softtwin.serial.protocol import Fault
 
 __all__ = ["Mode", "LinkApi", "EventKind", "dumps", "printable", "fault_names", "rounded"]
 
@@ -102,6 +102,6 @@ def fault_names(flags: int) -> list[str]:
     Parameters
     ----------
     flags : int
-        :class:`~softtwin.protocol.Fault` bit mask (``STA`` faults).
+        :class:`~softtwin.serial.protocol.Fault` bit mask (``STA`` faults).
     """
     return [name for f, name in _FAULT_NAMES if flags & f]

@@ -36,8 +36,8 @@ from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Response
 
-from .core import RobotService
-from .validate import MessageError, parse_json, validate_client_message
+from softtwin.server.core import RobotService
+from softtwin.server.validate import MessageError, parse_json, validate_client_message
 
 __all__ = ["WebApp", "web_root", "PLACEHOLDER_HTML", "CLOSE_UNAUTHORIZED"]
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..observers import DEFAULT_OBSERVER, OBSERVERS
+from softtwin.estimation.observers import DEFAULT_OBSERVER, OBSERVERS
 
 __all__ = ["ServerConfig"]
 

@@ -38,20 +38,20 @@ from typing import Any
 import numpy as np
 import orjson
 
-from .. import __version__
-from .. import kinematics as kin
-from ..estimation.health import SETTLE_AFTER_VENT_S, SensorHealth
-from ..link import CLOSED, CONNECTING, READY, ImuSample, StatusSample, TofSample
-from ..observers import OBSERVERS, Estimate, make_observer
-from ..protocol import Fault
-from ..robot import Robot, RobotError, check_within_envelope, firmware_mismatch, robot_from_dict
-from .api import EventKind, LinkApi, Mode, dumps, fault_names, printable, rounded
-from .config import ServerConfig
-from .latency import LatencyLog
-from .record import SessionRecord
-from .safety import GuardedDevice, LoopWatchdog
-from .session import Client, Lease, TokenBucket, new_session_id, text_frame
-from .validate import OPERATOR_TYPES, MessageError, parse_json, validate_client_message
+from softtwin import __version__
+from softtwin.estimation.health import SETTLE_AFTER_VENT_S, SensorHealth
+from softtwin.estimation.observers import OBSERVERS, Estimate, make_observer
+from softtwin.model import kinematics as kin
+from softtwin.model.robot import Robot, RobotError, check_within_envelope, firmware_mismatch, robot_from_dict
+from softtwin.serial.link import CLOSED, CONNECTING, READY, ImuSample, StatusSample, TofSample
+from softtwin.serial.protocol import Fault
+from softtwin.server.api import EventKind, LinkApi, Mode, dumps, fault_names, printable, rounded
+from softtwin.server.config import ServerConfig
+from softtwin.server.latency import LatencyLog
+from softtwin.server.record import SessionRecord
+from softtwin.server.safety import GuardedDevice, LoopWatchdog
+from softtwin.server.session import Client, Lease, TokenBucket, new_session_id, text_frame
+from softtwin.server.validate import OPERATOR_TYPES, MessageError, parse_json, validate_client_message
 
 __all__ = ["ServerConfig", "RobotService", "LatencyLog", "PROTOCOL"]
 
@@ -90,17 +90,17 @@ class RobotService:
 
     Parameters
     ----------
-    robot : softtwin.robot.Robot
+    robot : softtwin.model.robot.Robot
     link : SerialLink or LegacyLink (or a device with the same API)
         Created with ``on_telemetry=service.on_telemetry, on_state=service.on_link_state``
         (or attached later with :meth:`attach_link`); opened by :meth:`start`.
     config : ServerConfig
     recorder : softtwin.recording.Recorder, optional
-    truth : callable () -> softtwin.kinematics.Pose, optional
+    truth : callable () -> softtwin.model.kinematics.Pose, optional
         The twin's ground truth now (``--sim``): recorded under ``/truth``.
     controller_factory : callable (robot, device, info) -> ClosedLoop, optional
         Default :class:`softtwin.control.ClosedLoop` with the firmware's limits.
-    envelope : softtwin.robot.Robot, optional
+    envelope : softtwin.model.robot.Robot, optional
         The hard limits no client edit can widen: each module's ``length_min_mm`` ..
         ``length_max_mm`` (default: ``robot``, the description the server started with).
     """
@@ -1774,7 +1774,7 @@ class RobotService:
 
 def _ik_preview(geo, position_m, platform, initial) -> dict:
     """Compute thread: the state's target object (mm) with the IK preview."""
-    from ..control import solve_target
+    from softtwin.control import solve_target
 
     ik = solve_target(geo, position_m, platform, initial if initial is not None else np.mean(geo.flat_limits(), axis=0))
     out = {
@@ -1790,7 +1790,7 @@ def _ik_preview(geo, position_m, platform, initial) -> dict:
 
 
 def _default_controller(robot: Robot, device: Any, info: Any):
-    from ..control import ClosedLoop
+    from softtwin.control import ClosedLoop
 
     kw: dict[str, Any] = {"clock": time.monotonic}  # commands stamped when they are really sent
     if info is not None and getattr(info, "pulse_max_s", None):

@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from ..link import ImuSample, TofSample
-from ..viz.foxglove import frame_transforms, scene_update, tip_pose
-from .api import fault_names
+from softtwin.serial.link import ImuSample, TofSample
+from softtwin.server.api import fault_names
+from softtwin.viz.foxglove import frame_transforms, scene_update, tip_pose
 
 __all__ = ["SessionRecord"]
 
@@ -36,7 +36,7 @@ class SessionRecord:
     recorder : softtwin.recording.Recorder or None
     t0 : float [s]
         The server's start on ``time.monotonic``.
-    truth : callable () -> softtwin.kinematics.Pose, optional
+    truth : callable () -> softtwin.model.kinematics.Pose, optional
         The twin's ground truth now (``--sim``).
     """
 
@@ -179,13 +179,13 @@ class SessionRecord:
 
         Parameters
         ----------
-        est : softtwin.observers.Estimate
+        est : softtwin.estimation.observers.Estimate
             the estimate.
         observer : str
             the observer's name.
         epoch : int
             the observer's epoch (counts its resets and replacements).
-        geo : softtwin.kinematics.Geometry
+        geo : softtwin.model.kinematics.Geometry
             the robot's geometry (for the scene).
         target_m : array_like (3,) [m] or None
             the current target, world frame.

@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from ..link import CommandResult
+from softtwin.serial.link import CommandResult
 
 __all__ = ["GuardedDevice", "LoopWatchdog", "REASON_DISARMED"]
 

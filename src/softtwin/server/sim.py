@@ -1,6 +1,6 @@
 """``softtwin serve --sim``: the digital twin behind a real pseudo-terminal, in real time.
 
-The server talks to it through :class:`softtwin.link.SerialLink` on the pty, exactly as to the
+The server talks to it through :class:`softtwin.serial.link.SerialLink` on the pty, exactly as to the
 robot's serial port (the full serial path: framing, checksums, handshake, heartbeat, ACKs,
 reconnection). :class:`SimTwin` wraps :class:`softtwin.twin.pty.PtyTwin` (the simulated robot
 and its firmware emulator on the real clock, in a thread of this process) with what the server
@@ -23,7 +23,7 @@ import threading
 import time
 from pathlib import Path
 
-from ..robot import Robot
+from softtwin.model.robot import Robot
 
 __all__ = ["SimTwin", "default_sim_baud", "default_sim_tx_buffer"]
 
@@ -61,7 +61,7 @@ class SimTwin:
 
     Parameters
     ----------
-    robot : softtwin.robot.Robot
+    robot : softtwin.model.robot.Robot
     seed : int
         Sensor noise and timing seed.
     baud : int or None
@@ -71,8 +71,8 @@ class SimTwin:
     """
 
     def __init__(self, robot: Robot, seed: int = 0, baud: int | None = -1, tx_buffer_bytes: int | None = None) -> None:
-        from ..protocol import LineAssembler
-        from ..twin.pty import PtyTwin
+        from softtwin.serial.protocol import LineAssembler
+        from softtwin.twin.pty import PtyTwin
 
         self.robot = robot
         if baud == -1:
@@ -136,7 +136,7 @@ class SimTwin:
         Parameters
         ----------
         cause : str
-            the ``BOOT`` frame's reset cause, one of :data:`~softtwin.protocol.RESET_CAUSES`.
+            the ``BOOT`` frame's reset cause, one of :data:`~softtwin.serial.protocol.RESET_CAUSES`.
         """
         self.twin.reset_board(cause)
         log.info("sim: board reset (%s)", cause)
@@ -166,7 +166,7 @@ class SimTwin:
         self.twin.set_sensor_fault(sensor, module, fault)
 
     def truth(self):
-        """The true pose now (``softtwin.kinematics.Pose``)."""
+        """The true pose now (``softtwin.model.kinematics.Pose``)."""
         with self.twin._lock:
             return self.twin.sim.truth()
 
@@ -195,7 +195,7 @@ def _event_reporter(twin: SimTwin, stop: threading.Event, period_s: float = 0.00
     import queue
     import sys
 
-    from ..protocol import LineAssembler
+    from softtwin.serial.protocol import LineAssembler
 
     chars = {0: "-", 1: "I", -1: "V"}  # Valve.CLOSED, INFLATE, VENT
     lines: queue.SimpleQueue = queue.SimpleQueue()
@@ -258,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     import signal
     import sys
 
-    from ..robot import default_robot_path, load_robot
+    from softtwin.model.robot import default_robot_path, load_robot
 
     p = argparse.ArgumentParser(prog="python -m softtwin.server.sim")
     p.add_argument("--robot", default=str(default_robot_path()))

@@ -22,7 +22,7 @@ import json
 import math
 from typing import Any
 
-from ..robot import SANE_MM
+from softtwin.model.robot import SANE_MM
 
 __all__ = [
     "CLIENT_TYPES",

@@ -1,4 +1,4 @@
-"""An in-process robot on virtual time, with the host API of :class:`softtwin.link.SerialLink`.
+"""An in-process robot on virtual time, with the host API of :class:`softtwin.serial.link.SerialLink`.
 
 :class:`VirtualDevice` pairs a :class:`~softtwin.twin.robot.SimulatedRobot` with a
 :class:`~softtwin.twin.firmware.FirmwareEmulator` on a
@@ -7,8 +7,8 @@ a :class:`softtwin.serial.HostSession` (handshake and its checks, ``HB`` every h
 period, sequence numbers, answers, time-outs, losses), fed the firmware's bytes and the
 virtual time. Real encoded protocol lines go both ways, so every firmware rule applies
 (sequence window, limits, watchdog, latched faults) and every host rule too; telemetry comes
-as the same typed samples, in SI (:class:`softtwin.link.TofSample`,
-:class:`~softtwin.link.ImuSample`, :class:`~softtwin.link.StatusSample`), delivered to a
+as the same typed samples, in SI (:class:`softtwin.serial.link.TofSample`,
+:class:`~softtwin.serial.link.ImuSample`, :class:`~softtwin.serial.link.StatusSample`), delivered to a
 callback and to a bounded queue.
 
 Time passes only when the device is driven: :meth:`VirtualDevice.advance` (or
@@ -38,8 +38,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ..robot import Robot
-from ..serial import (
+from softtwin.model.robot import Robot
+from softtwin.serial import (
     READY,
     REASON_TIMEOUT,
     STATE_CHANGES,
@@ -55,10 +55,10 @@ from ..serial import (
     TelemetryQueue,
     TofSample,
 )
-from ..serial.driver import session_attribute
-from .clock import VirtualClock
-from .firmware import FirmwareEmulator
-from .robot import SimulatedRobot
+from softtwin.serial.driver import session_attribute
+from softtwin.twin.clock import VirtualClock
+from softtwin.twin.firmware import FirmwareEmulator
+from softtwin.twin.robot import SimulatedRobot
 
 __all__ = ["VirtualDevice", "LineFaults"]
 
@@ -153,7 +153,7 @@ class VirtualDevice(DeviceCommands):
 
     Parameters
     ----------
-    robot : softtwin.robot.Robot
+    robot : softtwin.model.robot.Robot
     seed : int
         Seeds the simulated robot (sensor noise, timing) and the line faults.
     clock : VirtualClock, optional
@@ -177,10 +177,10 @@ class VirtualDevice(DeviceCommands):
     clock, sim, firmware
     session : softtwin.serial.HostSession
         The host side (the same class under ``SerialLink``).
-    telemetry : softtwin.link.TelemetryQueue
+    telemetry : softtwin.serial.link.TelemetryQueue
     faults : dict {"tx": LineFaults, "rx": LineFaults}
         ``tx`` = host -> firmware, ``rx`` = firmware -> host.
-    last_status : softtwin.link.StatusSample or None
+    last_status : softtwin.serial.link.StatusSample or None
 
     Examples
     --------
@@ -385,7 +385,7 @@ class VirtualDevice(DeviceCommands):
         Parameters
         ----------
         cause : str
-            the ``BOOT`` frame's reset cause, one of :data:`~softtwin.protocol.RESET_CAUSES`.
+            the ``BOOT`` frame's reset cause, one of :data:`~softtwin.serial.protocol.RESET_CAUSES`.
         """
         self.firmware.boot(cause)
 

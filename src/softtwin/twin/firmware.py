@@ -1,8 +1,8 @@
 """The robot's firmware, in Python: serial protocol v1 exactly as ``firmware/`` answers it.
 
 :class:`FirmwareEmulator` is a line-for-line port of the C++ core (``firmware/src/core``:
-``Controller::step``, ``ValveBank``) on top of :mod:`softtwin.protocol` (framing, sequence
-window and refusal order through :class:`~softtwin.protocol.CommandGate`, the same gate the
+``Controller::step``, ``ValveBank``) on top of :mod:`softtwin.serial.protocol` (framing, sequence
+window and refusal order through :class:`~softtwin.serial.protocol.CommandGate`, the same gate the
 shared vectors check). One loop iteration, :meth:`FirmwareEmulator.tick`, does what
 ``Controller::step`` does, in the same order:
 
@@ -46,10 +46,10 @@ from typing import Any
 
 import numpy as np
 
-from .. import protocol as p
-from ..robot import Robot
-from .clock import Clock, RealClock
-from .robot import ImuReading, TofReading
+from softtwin.model.robot import Robot
+from softtwin.serial import protocol as p
+from softtwin.twin.clock import Clock, RealClock
+from softtwin.twin.robot import ImuReading, TofReading
 
 __all__ = [
     "FirmwareEmulator",
@@ -192,7 +192,7 @@ class FirmwareEmulator:
 
     Parameters
     ----------
-    robot : softtwin.robot.Robot
+    robot : softtwin.model.robot.Robot
         Shape announced in ``VER`` (modules, actuators per module).
     sim : SimulatedRobot or None
         The robot the valves drive and the sensors read (see the module docstring).
@@ -212,7 +212,7 @@ class FirmwareEmulator:
 
     Attributes
     ----------
-    gate : softtwin.protocol.CommandGate
+    gate : softtwin.serial.protocol.CommandGate
         Sequence window, refusals, ESTOP latch.
     rate_hz : int
     tx_seq : int
@@ -289,7 +289,7 @@ class FirmwareEmulator:
         Parameters
         ----------
         reset_cause : str
-            the ``BOOT`` frame's cause, one of :data:`~softtwin.protocol.RESET_CAUSES`.
+            the ``BOOT`` frame's cause, one of :data:`~softtwin.serial.protocol.RESET_CAUSES`.
         """
         if reset_cause not in p.RESET_CAUSES:
             raise ValueError(f"reset_cause {reset_cause!r} not one of {', '.join(p.RESET_CAUSES)}")
@@ -380,7 +380,7 @@ class FirmwareEmulator:
 
     @property
     def faults(self) -> int:
-        """The ``STA faults`` bit mask now (:class:`softtwin.protocol.Fault` bits)."""
+        """The ``STA faults`` bit mask now (:class:`softtwin.serial.protocol.Fault` bits)."""
         f = 0
         if self.gate.latched & p.Fault.ESTOP:
             f |= p.Fault.ESTOP

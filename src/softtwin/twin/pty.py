@@ -3,7 +3,7 @@
 :class:`PtyTwin` runs a :class:`~softtwin.twin.robot.SimulatedRobot` and its
 :class:`~softtwin.twin.firmware.FirmwareEmulator` on the real clock in a background thread and
 exposes the firmware's serial line as the slave side of a pseudo-terminal (``os.openpty``, raw
-mode). pyserial, a terminal (``screen /dev/pts/N``), :class:`softtwin.link.SerialLink` and the
+mode). pyserial, a terminal (``screen /dev/pts/N``), :class:`softtwin.serial.link.SerialLink` and the
 server open it as they open a real board. Optionally a symlink (``link_path``) points at it,
 and is re-pointed when the board is "re-plugged".
 
@@ -45,11 +45,11 @@ import threading
 import tty
 from pathlib import Path
 
-from ..robot import Robot
-from .clock import Clock, RealClock
-from .device import LineFaults
-from .firmware import FirmwareEmulator
-from .robot import SimulatedRobot
+from softtwin.model.robot import Robot
+from softtwin.twin.clock import Clock, RealClock
+from softtwin.twin.device import LineFaults
+from softtwin.twin.firmware import FirmwareEmulator
+from softtwin.twin.robot import SimulatedRobot
 
 __all__ = ["PtyTwin", "point_symlink"]
 
@@ -271,7 +271,7 @@ class PtyTwin:
         Parameters
         ----------
         cause : str
-            the ``BOOT`` frame's reset cause, one of :data:`~softtwin.protocol.RESET_CAUSES`.
+            the ``BOOT`` frame's reset cause, one of :data:`~softtwin.serial.protocol.RESET_CAUSES`.
         hold_s : float [s]
             how long it is held in reset.
         """

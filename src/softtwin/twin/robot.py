@@ -8,13 +8,13 @@ compares the observers with (the "motion capture"):
   plant integrates exactly between changes.
 - **ground truth**, richer than any observer's assumption:
 
-  - every module bends with *variable* curvature (:func:`softtwin.kinematics.arc_position`
+  - every module bends with *variable* curvature (:func:`softtwin.model.kinematics.arc_position`
     with ``skew``; ``[twin] curvature_skew``, one value per module allowed), so neither the
     rigid nor the constant-curvature model is exact;
   - a tip payload ``payload_g`` sags the robot: module i bends by an extra
     ``sag_deg_per_g * payload_g * (lever_i / L) / M`` degrees towards -Z, where ``lever_i`` is
     the horizontal distance from module i's lower platform centre to the tip, L the robot's
-    length (:meth:`softtwin.robot.Robot.rest_height`) and M the number of modules: the bend is
+    length (:meth:`softtwin.model.robot.Robot.rest_height`) and M the number of modules: the bend is
     about the horizontal axis perpendicular to the lever arm, in the sense that lowers the tip
     (the total extra bend of the whole robot is ``sag_deg_per_g * payload_g`` at most, when the
     payload is one robot length away from the axis). The sag changes the geometry, not the
@@ -27,7 +27,7 @@ compares the observers with (the "motion capture"):
   (100 Hz: the BNO055's fusion output), its noise, 1/16 deg steps and a constant bias. Every
   sensor draws from its own seeded stream: the same seed gives the same readings, and a fault on
   one sensor does not change another's noise. Readings are computed from the true pose at their
-  sample time (:func:`softtwin.kinematics.sensor_readings`, or the same formulas in scalar form
+  sample time (:func:`softtwin.model.kinematics.sensor_readings`, or the same formulas in scalar form
   for one sample).
 - **logs** for safety tests: every valve change (:attr:`SimulatedRobot.valve_log`), every
   actuator that goes above its module's ``length_max_mm`` or bursts (``burst_length_mm``)
@@ -48,10 +48,10 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from .. import kinematics as kin
-from ..model.actuator import ActuatorParams, Plant, Valve
-from ..robot import Robot
-from .sensors import TOF_OUT_OF_RANGE_MM, ImuModel, SensorParams, TofModel
+from softtwin.model import kinematics as kin
+from softtwin.model.actuator import ActuatorParams, Plant, Valve
+from softtwin.model.robot import Robot
+from softtwin.twin.sensors import TOF_OUT_OF_RANGE_MM, ImuModel, SensorParams, TofModel
 
 __all__ = [
     "SimulatedRobot",
@@ -75,7 +75,7 @@ _TOF_OK, _TOF_NO_SENSOR = 0, 1
 _IMU_OK, _IMU_NO_SENSOR = 0, 1
 #: An actuator moving faster than this counts as "moving" for the TOF outlier model [m/s].
 MOVING_M_S = 1e-3
-# 8-point Gauss-Legendre nodes and weights on [0, 1] (as softtwin.kinematics.arc_position).
+# 8-point Gauss-Legendre nodes and weights on [0, 1] (as softtwin.model.kinematics.arc_position).
 _GL = [(0.5 * (float(x) + 1.0), 0.5 * float(w)) for x, w in zip(*np.polynomial.legendre.leggauss(8))]
 
 
@@ -92,7 +92,7 @@ class TofReading:
     distance_m : float or None [m]
         The reading (None when ``status`` is not OK).
     status : int
-        :class:`softtwin.protocol.TofStatus` (0 OK, 1 NO_SENSOR).
+        :class:`softtwin.serial.protocol.TofStatus` (0 OK, 1 NO_SENSOR).
     true_m : float [m]
         The noise-free distance (for tests).
     """
@@ -116,7 +116,7 @@ class ImuReading:
     calib : int
         BNO055 system calibration 0..3.
     status : int
-        :class:`softtwin.protocol.ImuStatus`.
+        :class:`softtwin.serial.protocol.ImuStatus`.
     true_roll_rad, true_pitch_rad : float [rad]
     """
 
@@ -226,7 +226,7 @@ class SimulatedRobot:
 
     Parameters
     ----------
-    robot : softtwin.robot.Robot
+    robot : softtwin.model.robot.Robot
     seed : int or None
         Seeds the sensor noise and timing; None: the robot's ``[twin] seed``.
     skew : float or sequence (M,), optional
@@ -246,7 +246,7 @@ class SimulatedRobot:
 
     Attributes
     ----------
-    geo : softtwin.kinematics.Geometry
+    geo : softtwin.model.kinematics.Geometry
     plant : softtwin.model.actuator.Plant
         Brought up to date lazily: call :meth:`sync` before reading it directly.
     t_s : float [s]
@@ -470,7 +470,7 @@ class SimulatedRobot:
 
         Returns
         -------
-        softtwin.kinematics.Pose
+        softtwin.model.kinematics.Pose
             Unbatched: p_upper (M, 3), p_tip (3,) [m], ...; ``lengths`` (N,) are the plant's
             true actuator lengths.
         """
@@ -595,7 +595,7 @@ class SimulatedRobot:
         Returns
         -------
         tof, roll, pitch : ndarray (K, M) [m, rad, rad]
-            :func:`softtwin.kinematics.sensor_readings` of :meth:`pose_of` (one sample without
+            :func:`softtwin.model.kinematics.sensor_readings` of :meth:`pose_of` (one sample without
             payload: the same numbers from a scalar path, several times faster).
         """
         lengths = np.asarray(lengths, dtype=float)

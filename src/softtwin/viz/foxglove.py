@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from .. import kinematics as kin
-from ..model.rotations import quaternion_from_matrix
-from .scene import (
+from softtwin.model import kinematics as kin
+from softtwin.model.rotations import quaternion_from_matrix
+from softtwin.viz.scene import (
     ACTUATOR_COLORS,
     ACTUATOR_THICKNESS_M,
     DISC_THICKNESS_M,
@@ -221,7 +221,7 @@ def frame_transforms(pose: kin.Pose, t_ns: int, prefix: str = "") -> list[dict[s
 
     Parameters
     ----------
-    pose : softtwin.kinematics.Pose
+    pose : softtwin.model.kinematics.Pose
         Unbatched, finite.
     t_ns : int
         Timestamp [ns].
@@ -254,7 +254,7 @@ def tip_pose(pose: kin.Pose, t_ns: int, prefix: str = "") -> dict[str, Any]:
 
     Parameters
     ----------
-    pose : softtwin.kinematics.Pose
+    pose : softtwin.model.kinematics.Pose
         Unbatched, finite.
     t_ns : int
         Timestamp [ns].
@@ -280,8 +280,8 @@ def scene_update(
 
     Parameters
     ----------
-    geo : softtwin.kinematics.Geometry
-    pose : softtwin.kinematics.Pose
+    geo : softtwin.model.kinematics.Geometry
+    pose : softtwin.model.kinematics.Pose
         Unbatched.
     t_ns : int
         Timestamp [ns].

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import kinematics as kin
-from ..model.rotations import quaternion_from_matrix
+from softtwin.model import kinematics as kin
+from softtwin.model.rotations import quaternion_from_matrix
 
 __all__ = [
     "SceneGeometry",
@@ -94,9 +94,9 @@ def scene_geometry(geo: kin.Geometry, pose: kin.Pose) -> SceneGeometry | None:
 
     Parameters
     ----------
-    geo : softtwin.kinematics.Geometry
+    geo : softtwin.model.kinematics.Geometry
         The robot (radii, actuator angles).
-    pose : softtwin.kinematics.Pose
+    pose : softtwin.model.kinematics.Pose
         Unbatched: ``p_lower``, ``p_upper`` (M, 3) [m], ``R_lower``, ``R_upper`` (M, 3, 3).
 
     Returns

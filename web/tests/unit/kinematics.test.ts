@@ -66,7 +66,7 @@ describe('CC kinematics, by hand from the formulas', () => {
     close(pose.tip, [0, 1, 2].map((c) => pose.upperP[1][c] + 7 * n1[c]), 1e-12);
   });
 
-  it('matches the server (softtwin.kinematics.fk_lengths) to 1e-9 mm', () => {
+  it('matches the server (softtwin.model.kinematics.fk_lengths) to 1e-9 mm', () => {
     // numbers printed by src/softtwin/kinematics.py for this robot and these lengths
     const pose = fkLengths(ROBOT, L);
     close(pose.upperP[0], [4.569204695561946, 2.6380315609651763, 54.66112198815797]);

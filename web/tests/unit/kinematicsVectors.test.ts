@@ -8,7 +8,7 @@ import { PLATFORM_THICKNESS_MM, RobotView } from '../../src/scene/robotView';
 
 /**
  * protocol/kinematics/vectors.json: actuator lengths -> every platform and the tip, computed by
- * the server's softtwin.kinematics (make_vectors.py). Robot frame, Z up, mm, as in Python; only
+ * the server's softtwin.model.kinematics (make_vectors.py). Robot frame, Z up, mm, as in Python; only
  * the renderer's checks below convert to three.js (Y up, m).
  */
 type V3 = [number, number, number];

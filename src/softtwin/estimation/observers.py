@@ -5,7 +5,7 @@
     R = 0.40 mm^2 per sample) and its rigid model (platform rotated about its centre, which sits
     at the TOF height).
 ``cc`` (default)
-    The gated, reading-proportional Kalman filter of :mod:`softtwin.filters` and the
+    The gated, reading-proportional Kalman filter of :mod:`softtwin.estimation.filters` and the
     constant-curvature model: the platform centre also moves sideways as the module bends, and the
     TOF is read as a distance along the lower platform's axis to the upper platform's plane.
 
@@ -27,9 +27,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from . import kinematics as kin
-from .filters import GatedKalmanFilter, KalmanFilter
-from .robot import Robot
+from softtwin.estimation.filters import GatedKalmanFilter, KalmanFilter
+from softtwin.model import kinematics as kin
+from softtwin.model.robot import Robot
 
 
 @dataclass
@@ -406,7 +406,7 @@ class CurvatureObserver(Observer):
     tare_s : float [s]
         IMU calibration window at the start (see :class:`Observer`; 0: none).
     **filter_args
-        Keyword arguments of :class:`~softtwin.filters.GatedKalmanFilter` (default ``sigma_rel``:
+        Keyword arguments of :class:`~softtwin.estimation.filters.GatedKalmanFilter` (default ``sigma_rel``:
         the robot's ``sensors.tof_sigma_rel``).
     """
 

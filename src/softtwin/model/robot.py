@@ -39,16 +39,16 @@ def parameter_tables() -> dict[str, dict[str, float]]:
     and :class:`softtwin.twin.sensors.SensorParams` (defaults fitted to the real PETER data, see
     docs/twin.md): one source of truth for names, defaults and validity.
     """
-    from .model.actuator import ActuatorParams
-    from .twin.sensors import SensorParams
+    from softtwin.model.actuator import ActuatorParams
+    from softtwin.twin.sensors import SensorParams
 
     return {"actuator": ActuatorParams().to_table(), "sensors": SensorParams().to_table(), "twin": dict(TWIN_DEFAULTS)}
 
 
 def _check_table(name: str, values: dict[str, float]) -> None:
     """Run the model's own validation of a parameter table (ValueError names the key)."""
-    from .model.actuator import ActuatorParams
-    from .twin.sensors import SensorParams
+    from softtwin.model.actuator import ActuatorParams
+    from softtwin.twin.sensors import SensorParams
 
     if name == "actuator":
         ActuatorParams.from_table(values)
@@ -416,7 +416,7 @@ def parse_robot(text: str, source: str = "<robot>") -> Robot:
 
 def robots_dir() -> Path:
     """The ``robots/`` folder of the repository (descriptions shipped with softtwin)."""
-    return Path(__file__).resolve().parents[2] / "robots"
+    return Path(__file__).resolve().parents[3] / "robots"
 
 
 def default_robot_path() -> Path:

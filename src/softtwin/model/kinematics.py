@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .robot import Robot
+from softtwin.model.robot import Robot
 
 # Gauss-Legendre nodes on [0, 1] for the VC position integral (exact for the smooth integrands).
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(8)

@@ -34,9 +34,8 @@ import time
 from collections.abc import Callable
 
 import serial
-
-from .serial.driver import DeviceCommands, LinkError, TelemetryQueue, session_attribute
-from .serial.events import (
+from softtwin.serial.driver import DeviceCommands, LinkError, TelemetryQueue, session_attribute
+from softtwin.serial.events import (
     CLOSED,
     CONNECTING,
     LINK_STATES,
@@ -58,7 +57,7 @@ from .serial.events import (
     StatusSample,
     TofSample,
 )
-from .serial.host import HostSession, TimeUnwrapper
+from softtwin.serial.host import HostSession, TimeUnwrapper
 
 __all__ = [
     "CONNECTING",

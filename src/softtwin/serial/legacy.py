@@ -10,7 +10,7 @@ acknowledgements or watchdog:
 
 Valves are numbered 0..5 across the two modules: ``valve = 3 * (module - 1) + actuator``.
 
-:class:`LegacyLink` offers the public methods of :class:`softtwin.link.SerialLink` that make
+:class:`LegacyLink` offers the public methods of :class:`softtwin.serial.link.SerialLink` that make
 sense here, so that the server can drive either. What differs, and why:
 
 - **No acknowledgements**: a command that was written returns ``ok=True`` with
@@ -32,7 +32,7 @@ sense here, so that the server can drive either. What differs, and why:
   cumulative inflation of each actuator (+ms per fill ms, -ms/3.5 per vent ms, never below 0)
   and refuses a fill that would exceed ``fill_max_s`` (reason ``LIMIT``).
 - Telemetry: the adapter polls ``M`` at ``poll_hz`` and delivers
-  :class:`softtwin.link.ImuSample` objects in radians; ``t_s`` is the host arrival time
+  :class:`softtwin.serial.link.ImuSample` objects in radians; ``t_s`` is the host arrival time
   (``time.monotonic``): the board sends no clock. Roll and pitch are taken to follow the
   docs/design.md convention (n = Rx(roll) Ry(pitch) e_z); the field order of the answer is
   ``euler_order`` (default ``yaw,roll,pitch`` per module, the BNO055's Euler order).
@@ -46,9 +46,8 @@ import time
 from collections.abc import Callable, Sequence
 
 import serial
-
-from . import protocol as p
-from .link import (
+from softtwin.serial import protocol as p
+from softtwin.serial.link import (
     CLOSED,
     CONNECTING,
     LOST,
@@ -67,7 +66,7 @@ from .link import (
     _Lost,
     log,
 )
-from .protocol import VENT_RATIO
+from softtwin.serial.protocol import VENT_RATIO
 
 __all__ = ["LegacyLink", "VENT_RATIO", "LEGACY_MAX_LINE"]
 
@@ -108,7 +107,7 @@ class LegacyLink(_LinkBase):
     reconnect_delay_s, read_timeout_s, write_timeout_s : float [s]
     queue_size : int
     port_factory, on_telemetry, on_state, reconnect
-        As for :class:`softtwin.link.SerialLink`.
+        As for :class:`softtwin.serial.link.SerialLink`.
     eol : bytes
         Line end of the commands (default LF).
     """
