@@ -179,6 +179,23 @@ describe('desktop: blank page to a reached target', () => {
     await waitFor(page, () => !document.querySelector('#btn-move').disabled, null, { timeout: 3000, what: 'Move enabled again' });
   });
 
+  it('the E-STOP stays on top and clickable with the Connection dialog open', async () => {
+    await page.click('#btn-connect');
+    assert.equal(await app(() => document.querySelector('#connect-dialog').open), true);
+    const hit = await app(() => {
+      const b = document.querySelector('#estop').getBoundingClientRect();
+      const el = document.elementFromPoint(b.left + b.width / 2, b.top + b.height / 2);
+      return el?.closest('#estop') !== null;
+    });
+    assert.ok(hit, 'elementFromPoint at the E-STOP centre is the E-STOP');
+    await shot(page, 'web-6b-estop-over-dialog');
+    await page.click('#estop');
+    await waitFor(page, () => window.__softtwin.app.session.latest?.mode === 'estop', null, { timeout: 5000, what: 'mode estop from the click' });
+    await page.click('#cd-cancel');
+    await page.click('#btn-reset');
+    await waitFor(page, () => window.__softtwin.app.session.latest?.mode !== 'estop', null, { timeout: 8000, what: 'reset' });
+  });
+
   it('chooses another observer (set_observer)', async () => {
     const obs = await app(() => ({ all: window.__softtwin.app.session.welcome.observers, cur: window.__softtwin.app.session.latest.observer }));
     const other = obs.all.find((o) => o !== obs.cur);

@@ -49,7 +49,8 @@ export class DomUI {
     $<HTMLInputElement>(d, '#cd-address').value = this.app.serverAddress || location.host;
     $<HTMLInputElement>(d, '#cd-token').value = this.app.token;
     $<HTMLSelectElement>(d, '#cd-role').value = this.app.session.role;
-    if (!d.open) d.showModal();
+    // not modal: a modal dialog's backdrop would take the E-STOP's clicks (nothing may cover it)
+    if (!d.open) d.show();
     $<HTMLInputElement>(d, this.app.token ? '#cd-address' : '#cd-token').focus();
   }
 
