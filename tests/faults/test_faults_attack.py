@@ -216,8 +216,12 @@ def test_a05_a_recording_stops_at_its_cap_and_says_so(tmp_path):
         assert "its size cap (0.02 MB)" in ev["message"], ev
         assert s["mode"] in ("idle", "stopped")  # the session goes on
         (path,) = tmp_path.glob("*.mcap")
-        time.sleep(3.0)  # the writer's last chunk (flushed every 2 s) is out
-        size = path.stat().st_size
+        # the writer's last chunk (flushed every 2 s) is out once the size held for a flush period
+        deadline, size, since = time.monotonic() + 15.0, -1, time.monotonic()
+        while time.monotonic() < deadline and time.monotonic() - since < 2.1:
+            if path.stat().st_size != size:
+                size, since = path.stat().st_size, time.monotonic()
+            time.sleep(0.1)
         time.sleep(2.5)
         assert path.stat().st_size == size < 200_000
         op.close()

@@ -81,3 +81,15 @@ def test_a_halt_racing_a_pulse_on_its_way_closes_again_after_it_and_an_estop_alo
     guard.estop()
     guard.halt("after the e-stop")  # a CLOSE now would end the e-stop's venting
     assert link.calls == ["CLOSE", "INF", "CLOSE", "ESTOP"]
+
+
+def test_a_reset_after_an_estop_ends_its_venting_and_a_plain_reset_sends_nothing_more():
+    link = _SlowPulseLink()
+    link.reset_faults = lambda: (link.calls.append("RESET"), CommandResult(True))[1]
+    guard = GuardedDevice(link)
+    guard.reset_faults()
+    assert link.calls == ["RESET"]
+    guard.estop()
+    guard.reset_faults()
+    assert link.calls == ["RESET", "ESTOP", "RESET", "CLOSE"]
+    assert not guard.estopped and not guard.armed

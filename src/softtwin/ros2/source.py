@@ -357,8 +357,7 @@ class LocalSource(Source):
         if res.ok:
             self._reset_t = time.monotonic()
             self._estopped = False
-            if was:  # as the server: the venting ends, the loop starts again from the sensors
-                self.guard.halt("reset after an e-stop")
+            if was:  # as the server: the loop starts again from the sensors (the guard's reset closed the valves)
                 self._settle_until = time.monotonic() + SETTLE_AFTER_VENT_S
             self._commands.put(("reset", None, None))
             return True, "faults cleared"

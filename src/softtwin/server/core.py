@@ -50,7 +50,7 @@ from softtwin.server.config import ServerConfig
 from softtwin.server.latency import LatencyLog
 from softtwin.server.record import SessionRecord
 from softtwin.server.safety import GuardedDevice, LoopWatchdog
-from softtwin.server.session import Client, Lease, TokenBucket, new_session_id, text_frame
+from softtwin.server.session import Client, Lease, new_session_id, text_frame
 from softtwin.server.validate import OPERATOR_TYPES, MessageError, parse_json, validate_client_message
 
 __all__ = ["ServerConfig", "RobotService", "LatencyLog", "PROTOCOL"]
@@ -1076,10 +1076,8 @@ class RobotService:
             self._error(c, "bad_message", f"internal error handling {mtype}: {exc}", mtype)
         return None
 
-    #: Refused messages recorded per client: a bucket of this rate [1/s] and burst; the rest
-    #: are counted in the next one recorded (a refused message is never recorded whole).
-    REFUSALS_RECORDED_PER_S = 2.0
-    REFUSALS_RECORDED_BURST = 20
+    #: A refused message is never recorded whole: its reason at most this long, and at most
+    #: as many a second as the client's ``refusals_recorded`` bucket lets through.
     REFUSAL_TEXT_MAX = 300
 
     def _refused(self, c: Client, now: float, e: MessageError, size: int) -> None:
@@ -1087,9 +1085,7 @@ class RobotService:
         self._error(c, e.code, e.message, e.ref)
         if self.recorder is None:
             return
-        if c.refusal_bucket is None:
-            c.refusal_bucket = TokenBucket(self.REFUSALS_RECORDED_PER_S, self.REFUSALS_RECORDED_BURST)
-        if not c.refusal_bucket.take(now):
+        if not c.refusals_recorded.take(now):
             c.refusals_unrecorded += 1
             return
         self._record(
@@ -1659,10 +1655,9 @@ class RobotService:
             was = self.estop_latched
             self.estop_latched = False
             if was:
-                # the e-stop vented every actuator behind the loop's back: the venting ends
-                # here (valves closed), and the next move starts from what the sensors say,
-                # with a loop that has learned nothing from before the e-stop
-                await loop.run_in_executor(self._safety_pool, guard.halt, "reset after an e-stop")
+                # the e-stop vented every actuator behind the loop's back (the guard's reset
+                # ended the venting): the next move starts from what the sensors say, with a
+                # loop that has learned nothing from before the e-stop
                 self.controller = self.controller_factory(self.robot, guard, getattr(self.link, "info", None))
                 self._settle_until = time.monotonic() + SETTLE_AFTER_VENT_S
             if self.mode in (Mode.ESTOP, Mode.STOPPED):

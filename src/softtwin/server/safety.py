@@ -182,16 +182,20 @@ class GuardedDevice:
         return result
 
     def reset_faults(self, timeout_s: float | None = None) -> CommandResult:
-        """``RESET``: clear latched faults; once it succeeds, :meth:`close_all` sends again.
+        """``RESET``: clear latched faults; once it succeeds, :meth:`close_all` sends again, and
+        after an e-stop it does at once: the rest of the e-stop's venting ends (valves closed).
 
         Parameters
         ----------
         timeout_s : float [s], optional
             wait for the answer (default: the link's).
         """
+        was_estopped = self.estopped
         result = self._call("RESET", (), self.link.reset_faults, timeout_s)
         if result.ok:
             self.estopped = False
+            if was_estopped:
+                self.halt("reset after an e-stop")
         return result
 
     @property

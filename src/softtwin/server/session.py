@@ -180,7 +180,9 @@ class Client:
         self.states_replaced = 0
         self.on_sent = on_sent
         self.task: asyncio.Task | None = None
-        self.refusal_bucket: TokenBucket | None = None  # refusals recorded (RobotService._refused)
+        # refusals recorded (RobotService._refused): 2 a second after a burst of 20; the rest
+        # are counted in the next one recorded
+        self.refusals_recorded = TokenBucket(2.0, 20)
         self.refusals_unrecorded = 0
 
     def __repr__(self) -> str:
