@@ -261,8 +261,11 @@ def test_f15_server_killed_mid_pulse_firmware_closes_valves_and_the_restart_is_d
         last_rx = twin.host_lines(t1=t_restart)[-1]  # the last host frame the firmware got
         late_rx = twin.host_lines(t_kill, t_restart)  # written before the kill, read after it
         # a valve may open after the kill only by a pulse the server wrote before it (still in
-        # the pty); nothing else
-        late_pulses = {twin.pulse(line)[:2] for _, v, line in late_rx if v in ("INF", "VNT")}
+        # the pty, or read just before the kill with its valve change logged just after it: the
+        # twin logs a valve at the firmware's next tick, a few ms); nothing else
+        late_pulses = {
+            twin.pulse(line)[:2] for _, v, line in twin.host_lines(t_kill - 0.05, t_restart) if v in ("INF", "VNT")
+        }
         opened = [(j, s) for _, j, s in after_kill if s != "-"]
         assert all(o in late_pulses for o in opened), f"a valve opened after the kill: {after_kill}"
         t_closed = max([t for t, _, _ in after_kill], default=t_kill)
